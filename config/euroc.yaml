@@ -1,0 +1,87 @@
+# EuRoC MAV calibration (cam0, ADIS16448) and estimator settings.
+# Every parameter is described in README.md (Configuration reference).
+vio_backend:
+  ros__parameters:
+    backend: isam2
+    imu:
+      gyroscope_noise_density: 0.00016968
+      accelerometer_noise_density: 0.002
+      gyroscope_random_walk: 1.9393e-05
+      accelerometer_random_walk: 0.003
+      noise_inflation: 5.0
+      random_walk_inflation: 5.0
+      integration_sigma: 0.0001
+      gravity: 9.81
+      rate_hz: 200.0
+      max_gap_s: 0.05
+    camera:
+      T_BC:
+      - 0.0148655429818
+      - -0.999880929698
+      - 0.00414029679422
+      - -0.0216401454975
+      - 0.999557249008
+      - 0.0149672133247
+      - 0.025715529948
+      - -0.064676986768
+      - -0.0257744366974
+      - 0.00375618835797
+      - 0.999660727178
+      - 0.00981073058949
+      - 0.0
+      - 0.0
+      - 0.0
+      - 1.0
+      intrinsics:
+      - 458.654
+      - 457.296
+      - 367.215
+      - 248.375
+      distortion_model: radtan
+      distortion_coefficients:
+      - -0.28340811
+      - 0.07395907
+      - 0.00019359
+      - 1.76187114e-05
+      resolution:
+      - 752.0
+      - 480.0
+      pixel_sigma: 1.0
+    init:
+      rest_window_s: 1.0
+      acc_norm_tolerance: 0.25
+      acc_mean_drift: 0.15
+      gyro_mean_drift: 0.02
+      gyro_mean_max: 0.25
+      gyro_bias_sigma: 0.002
+      acc_bias_sigma: 0.1
+      velocity_sigma: 0.02
+      roll_pitch_sigma: 0.01
+      yaw_position_sigma: 0.001
+    keyframe:
+      min_interval_s: 0.1
+      max_interval_s: 0.3
+      min_parallax_px: 8.0
+      min_tracked_ratio: 0.6
+    tracks:
+      max_features: 80
+      min_observations: 3
+      min_parallax_deg: 1.0
+      max_observations: 60
+      outlier_gate_sigma: 3.0
+      landmark_distance_threshold_m: 40.0
+      dynamic_outlier_rejection_px: 10.0
+      rank_tolerance: 1.0
+    isam2:
+      relinearize_threshold: 0.05
+      relinearize_skip: 1
+      factorization: CHOLESKY
+      find_unused_factor_slots: true
+    recovery:
+      max_speed: 20.0
+      max_acc_bias: 2.0
+      max_gyro_bias: 0.5
+    frames:
+      odom: odom
+      base_link: base_link
+      publish_tf: true

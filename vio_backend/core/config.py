@@ -1,0 +1,344 @@
+"""Estimator configuration: one declarative table of parameters, loaded and validated once.
+
+The same table drives three things, so they cannot disagree: the YAML files under
+``config/`` (``vio_backend: ros__parameters: ...``), the rclpy node's parameter
+declarations (descriptions, ranges, read-only flags), and start-up validation, which
+refuses a bad value by naming the parameter and the reason.
+
+Noise is given as standard deviations or continuous-time noise densities, never as
+information; the code converts. Gates are in whitened units (σ).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Iterable, Mapping
+
+import numpy as np
+
+NODE_NAME = "vio_backend"
+
+
+class ConfigError(ValueError):
+    """A parameter has a value the estimator cannot run with. The message names it."""
+
+    def __init__(self, name: str, reason: str) -> None:
+        super().__init__(f"parameter '{name}': {reason}")
+        self.name = name
+        self.reason = reason
+
+
+@dataclass(frozen=True)
+class ParamSpec:
+    """One parameter: dotted name, default, meaning and admissible range."""
+
+    name: str
+    default: Any
+    description: str
+    min: float | None = None
+    max: float | None = None
+    choices: tuple[str, ...] | None = None
+    read_only: bool = True
+    length: int | None = None  # for float arrays
+
+
+def _p(name: str, default: Any, description: str, **kw: Any) -> ParamSpec:
+    return ParamSpec(name, default, description, **kw)
+
+
+# EuRoC MAV calibration (cam0 and the ADIS16448 IMU), from the dataset's sensor.yaml files.
+EUROC_T_BC = (
+    0.0148655429818, -0.999880929698, 0.00414029679422, -0.0216401454975,
+    0.999557249008, 0.0149672133247, 0.025715529948, -0.064676986768,
+    -0.0257744366974, 0.00375618835797, 0.999660727178, 0.00981073058949,
+    0.0, 0.0, 0.0, 1.0,
+)
+
+PARAMETERS: tuple[ParamSpec, ...] = (
+    _p("backend", "isam2", "Smoother: 'isam2' (incremental full smoothing) or 'fixed_lag' "
+       "(sliding window with FEJ marginalization prior).", choices=("isam2", "fixed_lag")),
+    # --- IMU noise (Kalibr / EuRoC conventions) ---
+    _p("imu.gyroscope_noise_density", 1.6968e-04, "Gyro white noise [rad/s/sqrt(Hz)].", min=0.0),
+    _p("imu.accelerometer_noise_density", 2.0e-3, "Accel white noise [m/s^2/sqrt(Hz)].", min=0.0),
+    _p("imu.gyroscope_random_walk", 1.9393e-05, "Gyro bias random walk [rad/s^2/sqrt(Hz)].", min=0.0),
+    _p("imu.accelerometer_random_walk", 3.0e-3, "Accel bias random walk [m/s^3/sqrt(Hz)].", min=0.0),
+    _p("imu.noise_inflation", 5.0, "Factor applied to the two white-noise densities: datasheet "
+       "values are an optimistic floor (vibration, unmodelled effects).", min=1.0, max=1000.0),
+    _p("imu.random_walk_inflation", 5.0, "Factor applied to the two bias random-walk densities.",
+       min=1.0, max=1000.0),
+    _p("imu.integration_sigma", 1.0e-4, "Preintegration position integration noise [m/sqrt(s)].",
+       min=0.0),
+    _p("imu.gravity", 9.81, "Gravity magnitude [m/s^2]; world is z-up, gravity along -z.",
+       min=9.0, max=10.5),
+    _p("imu.rate_hz", 200.0, "Nominal IMU rate [Hz], used to size buffers and detect gaps.",
+       min=1.0, max=10000.0),
+    _p("imu.max_gap_s", 0.05, "IMU gaps longer than this are reported (and bridged by the "
+       "integration, which is honest about the time elapsed).", min=0.0),
+    # --- Camera (cam0) ---
+    _p("camera.T_BC", list(EUROC_T_BC), "Camera pose in the body frame: 4x4 row-major, maps "
+       "camera points into the body frame (EuRoC cam0 T_BS).", length=16),
+    _p("camera.intrinsics", [458.654, 457.296, 367.215, 248.375], "Pinhole fu, fv, cu, cv [px].",
+       length=4),
+    _p("camera.distortion_model", "radtan", "Distortion of raw pixels: radtan (plumb_bob) or "
+       "equidistant.", choices=("radtan", "equidistant", "none")),
+    _p("camera.distortion_coefficients", [-0.28340811, 0.07395907, 0.00019359, 1.76187114e-05],
+       "Distortion coefficients (radtan k1 k2 p1 p2; equidistant k1..k4).", length=4),
+    _p("camera.resolution", [752.0, 480.0], "Image width, height [px].", length=2),
+    _p("camera.pixel_sigma", 1.0, "Feature measurement noise [px].", min=1e-3, max=100.0),
+    # --- Static initialization ---
+    _p("init.rest_window_s", 1.0, "Length of IMU data that must look static before the "
+       "estimator initializes from it [s].", min=0.2, max=30.0),
+    _p("init.acc_norm_tolerance", 0.25, "At rest the mean specific-force norm is within this "
+       "of gravity [m/s^2].", min=0.0),
+    _p("init.acc_mean_drift", 0.15, "At rest the mean specific force of the two halves of the "
+       "window differs by less than this [m/s^2] (robust to rotor vibration).", min=0.0),
+    _p("init.gyro_mean_drift", 0.02, "At rest the mean gyro rate of the two halves of the window "
+       "differs by less than this [rad/s].", min=0.0),
+    _p("init.gyro_mean_max", 0.25, "At rest the mean gyro rate is below this [rad/s]; it bounds "
+       "the gyro bias the detector accepts.", min=0.0),
+    _p("init.gyro_bias_sigma", 2.0e-3, "Prior sigma of the gyro bias estimated at rest [rad/s].",
+       min=1e-6),
+    _p("init.acc_bias_sigma", 0.1, "Prior sigma of the accelerometer bias [m/s^2].", min=1e-6),
+    _p("init.velocity_sigma", 0.02, "Prior sigma of the initial velocity (at rest) [m/s].",
+       min=1e-6),
+    _p("init.roll_pitch_sigma", 0.01, "Prior sigma of initial roll and pitch [rad].", min=1e-6),
+    _p("init.yaw_position_sigma", 1.0e-3, "Prior sigma fixing the gauge: initial yaw [rad] and "
+       "position [m].", min=1e-9),
+    # --- Keyframes ---
+    _p("keyframe.min_interval_s", 0.1, "No two keyframes closer than this [s].", min=0.0),
+    _p("keyframe.max_interval_s", 0.3, "A keyframe at least this often [s].", min=0.01, max=10.0),
+    _p("keyframe.min_parallax_px", 8.0, "Mean feature displacement since the last keyframe that "
+       "triggers a keyframe [px].", min=0.0),
+    _p("keyframe.min_tracked_ratio", 0.6, "A keyframe is taken when fewer than this fraction of "
+       "the last keyframe's tracks are still seen.", min=0.0, max=1.0),
+    # --- Feature tracks and smart factors ---
+    _p("tracks.max_features", 80, "Tracks used per keyframe (the longest-lived first); the cost "
+       "of a solve grows with it.", min=1, max=2000),
+    _p("tracks.min_observations", 3, "Keyframe observations a track needs to join the graph.",
+       min=2, max=100),
+    _p("tracks.min_parallax_deg", 1.0, "Rotation-compensated parallax a track needs to join the "
+       "graph [deg]: low-parallax factors linearize badly.", min=0.0, max=90.0),
+    _p("tracks.max_observations", 60, "Oldest observations beyond this are dropped from a track.",
+       min=2, max=1000),
+    _p("tracks.outlier_gate_sigma", 3.0, "Observations whose whitened reprojection error exceeds "
+       "this [sigma] are removed from their track.", min=0.5),
+    _p("tracks.landmark_distance_threshold_m", 40.0, "Triangulations farther than this are "
+       "treated as degenerate [m].", min=0.1),
+    _p("tracks.dynamic_outlier_rejection_px", 10.0, "A track whose worst reprojection error after "
+       "triangulation exceeds this is treated as degenerate [px].", min=0.0),
+    _p("tracks.rank_tolerance", 1.0, "Triangulation rank tolerance (pixel units, since the "
+       "factors use the pixel calibration).", min=0.0),
+    # --- iSAM2 ---
+    _p("isam2.relinearize_threshold", 0.05, "Relinearize a variable when its update exceeds this.",
+       min=0.0),
+    _p("isam2.relinearize_skip", 1, "Check relinearization every this many updates.", min=1,
+       max=1000),
+    _p("isam2.factorization", "CHOLESKY", "Linear solver inside iSAM2.", choices=("CHOLESKY", "QR")),
+    _p("isam2.find_unused_factor_slots", True, "Reuse the slots of removed factors (keeps the "
+       "factor table from growing with every smart-factor update)."),
+    # --- Recovery ---
+    _p("recovery.max_speed", 20.0, "A speed above this is divergence [m/s].", min=0.1),
+    _p("recovery.max_acc_bias", 2.0, "An accelerometer bias above this is divergence [m/s^2].",
+       min=0.01),
+    _p("recovery.max_gyro_bias", 0.5, "A gyro bias above this is divergence [rad/s].", min=0.001),
+    # --- Output frames (used by the node; here so every host reads the same file) ---
+    _p("frames.odom", "odom", "Frame of published poses (header.frame_id)."),
+    _p("frames.base_link", "base_link", "Frame of the body (child_frame_id)."),
+    _p("frames.publish_tf", True, "Publish odom -> base_link on /tf.", read_only=False),
+)
+
+SPECS: dict[str, ParamSpec] = {s.name: s for s in PARAMETERS}
+
+
+def _check_number(spec: ParamSpec, value: Any) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.floating, np.integer)):
+        raise ConfigError(spec.name, f"expected a number, got {type(value).__name__} {value!r}")
+    value = float(value)
+    if not np.isfinite(value):
+        raise ConfigError(spec.name, f"must be finite, got {value}")
+    if spec.min is not None and value < spec.min:
+        raise ConfigError(spec.name, f"must be >= {spec.min}, got {value}")
+    if spec.max is not None and value > spec.max:
+        raise ConfigError(spec.name, f"must be <= {spec.max}, got {value}")
+    return value
+
+
+def _coerce(spec: ParamSpec, value: Any) -> Any:
+    default = spec.default
+    if isinstance(default, bool):
+        if not isinstance(value, bool):
+            raise ConfigError(spec.name, f"expected true or false, got {value!r}")
+        return value
+    if isinstance(default, str):
+        if not isinstance(value, str):
+            raise ConfigError(spec.name, f"expected a string, got {value!r}")
+        if spec.choices is not None and value not in spec.choices:
+            raise ConfigError(spec.name, f"unknown value {value!r}; expected one of "
+                                         f"{', '.join(spec.choices)}")
+        return value
+    if isinstance(default, list):
+        if not isinstance(value, (list, tuple, np.ndarray)):
+            raise ConfigError(spec.name, f"expected a list of {spec.length} numbers, got {value!r}")
+        if spec.length is not None and len(value) != spec.length:
+            raise ConfigError(spec.name, f"expected {spec.length} numbers, got {len(value)}")
+        out = []
+        for v in value:
+            if isinstance(v, bool) or not isinstance(v, (int, float, np.floating, np.integer)):
+                raise ConfigError(spec.name, f"expected numbers, got {v!r}")
+            if not np.isfinite(float(v)):
+                raise ConfigError(spec.name, f"values must be finite, got {v}")
+            out.append(float(v))
+        return out
+    number = _check_number(spec, value)
+    if isinstance(default, int):
+        if number != int(number):
+            raise ConfigError(spec.name, f"expected an integer, got {value!r}")
+        return int(number)
+    return number
+
+
+def _check_rigid(name: str, T: np.ndarray) -> None:
+    R = T[:3, :3]
+    if not np.allclose(T[3], [0, 0, 0, 1], atol=1e-9):
+        raise ConfigError(name, f"last row must be [0 0 0 1], got {T[3].tolist()}")
+    err = np.abs(R.T @ R - np.eye(3)).max()
+    if err > 1e-4:
+        raise ConfigError(name, f"rotation block is not orthonormal (|R^T R - I| = {err:.2g})")
+    if np.linalg.det(R) < 0:
+        raise ConfigError(name, "rotation block has determinant -1 (a reflection, not a rotation)")
+
+
+class Config:
+    """Validated parameter values, read by dotted name (``cfg['imu.gravity']``).
+
+    Derived quantities that several modules need (the extrinsic as a matrix, the camera
+    matrix) are exposed as properties so every module reads them the same way.
+    """
+
+    def __init__(self, values: Mapping[str, Any] | None = None) -> None:
+        merged = {s.name: s.default for s in PARAMETERS}
+        for name, value in (values or {}).items():
+            if name not in SPECS:
+                raise ConfigError(name, "unknown parameter")
+            merged[name] = value
+        self._values = {name: _coerce(SPECS[name], v) for name, v in merged.items()}
+        self._validate_relations()
+
+    def _validate_relations(self) -> None:
+        _check_rigid("camera.T_BC", self.T_BC)
+        fu, fv, cu, cv = self["camera.intrinsics"]
+        if fu <= 0 or fv <= 0:
+            raise ConfigError("camera.intrinsics", f"focal lengths must be > 0, got {fu}, {fv}")
+        w, h = self["camera.resolution"]
+        if w <= 0 or h <= 0:
+            raise ConfigError("camera.resolution", f"must be > 0, got {w} x {h}")
+        if self["keyframe.min_interval_s"] > self["keyframe.max_interval_s"]:
+            raise ConfigError("keyframe.min_interval_s",
+                              f"must not exceed keyframe.max_interval_s "
+                              f"({self['keyframe.max_interval_s']})")
+
+    def __getitem__(self, name: str) -> Any:
+        return self._values[name]
+
+    def as_dict(self) -> dict[str, Any]:
+        return dict(self._values)
+
+    def replace(self, **changes: Any) -> "Config":
+        """A copy with some values changed; keys use '__' for '.' (``imu__gravity=9.8``)."""
+        values = self.as_dict()
+        values.update({k.replace("__", "."): v for k, v in changes.items()})
+        return Config(values)
+
+    def with_values(self, changes: Mapping[str, Any]) -> "Config":
+        values = self.as_dict()
+        values.update(changes)
+        return Config(values)
+
+    @property
+    def T_BC(self) -> np.ndarray:
+        return np.asarray(self["camera.T_BC"], dtype=float).reshape(4, 4)
+
+    @property
+    def K(self) -> np.ndarray:
+        fu, fv, cu, cv = self["camera.intrinsics"]
+        return np.array([[fu, 0.0, cu], [0.0, fv, cv], [0.0, 0.0, 1.0]])
+
+    @property
+    def distortion(self) -> np.ndarray:
+        return np.asarray(self["camera.distortion_coefficients"], dtype=float)
+
+
+def flatten(tree: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
+    """Nested YAML mapping -> dotted names, as ROS 2 does for nested parameters."""
+    flat: dict[str, Any] = {}
+    for key, value in tree.items():
+        name = f"{prefix}{key}"
+        if isinstance(value, Mapping):
+            flat.update(flatten(value, name + "."))
+        else:
+            flat[name] = value
+    return flat
+
+
+def parameters_from_yaml(text: str, node_name: str = NODE_NAME) -> dict[str, Any]:
+    """Read the ``<node>: ros__parameters:`` block of a ROS 2 parameter file."""
+    import yaml
+
+    doc = yaml.safe_load(text) or {}
+    if not isinstance(doc, Mapping):
+        raise ConfigError("<file>", "not a ROS 2 parameter file (top level is not a mapping)")
+    for key in (node_name, f"/{node_name}", "/**"):
+        block = doc.get(key)
+        if isinstance(block, Mapping) and "ros__parameters" in block:
+            params = block["ros__parameters"] or {}
+            flat = flatten(params)
+            flat.pop("use_sim_time", None)  # declared by rclpy itself, not an estimator value
+            return flat
+    raise ConfigError("<file>", f"no '{node_name}: ros__parameters:' block")
+
+
+def load_config(path: str | Path | None = None,
+                overrides: Mapping[str, Any] | None = None) -> Config:
+    """Load a parameter file (default: the package's EuRoC config) and apply overrides."""
+    path = Path(path) if path is not None else default_config_path()
+    try:
+        text = path.read_text()
+    except OSError as exc:
+        raise ConfigError("--config", f"cannot read {path}: {exc.strerror or exc}") from exc
+    values = parameters_from_yaml(text)
+    values.update(overrides or {})
+    return Config(values)
+
+
+def default_config_path(name: str = "euroc.yaml") -> Path:
+    """The package's ``config/<name>``: from a source checkout (editable install, tests) or
+    from ``share/vio_backend/config`` where pip or colcon installed the data files."""
+    import sys
+
+    candidates = [Path(__file__).resolve().parents[2] / "config" / name,
+                  Path(sys.prefix) / "share" / NODE_NAME / "config" / name]
+    try:  # a colcon install: the ament index knows the share directory
+        from ament_index_python.packages import get_package_share_directory
+
+        candidates.append(Path(get_package_share_directory(NODE_NAME)) / "config" / name)
+    except Exception:  # noqa: BLE001 - no ROS here, or package not in the index
+        pass
+    for path in candidates:
+        if path.is_file():
+            return path
+    raise ConfigError("--config", f"cannot find the package's config/{name}; pass --config FILE")
+
+
+def render_yaml(values: Mapping[str, Any], node_name: str = NODE_NAME,
+                names: Iterable[str] | None = None) -> str:
+    """Write values back as a nested ROS 2 parameter file (used to generate config/*.yaml)."""
+    import yaml
+
+    tree: dict[str, Any] = {}
+    for name in names or values.keys():
+        node = tree
+        *parents, leaf = name.split(".")
+        for part in parents:
+            node = node.setdefault(part, {})
+        node[leaf] = values[name]
+    return yaml.safe_dump({node_name: {"ros__parameters": tree}}, sort_keys=False)

@@ -1,0 +1,83 @@
+"""Plain data passed between the hosts (node, replay, tests) and the estimator core.
+
+Everything here is ROS-free and file-free: adapters convert messages into these types and
+the estimator's outputs back into messages. Time is integer nanoseconds throughout.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from enum import Enum
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class ImuSample:
+    """One IMU reading in the body (= IMU) frame.
+
+    ``acc`` is specific force [m/s²] (reads about +9.81 along "up" at rest); ``gyro`` is
+    angular rate [rad/s].
+    """
+
+    t_ns: int
+    acc: np.ndarray
+    gyro: np.ndarray
+
+
+@dataclass(frozen=True)
+class FeatureFrame:
+    """The feature tracks observed in one image.
+
+    ``xy`` holds undistorted normalized image coordinates (x/z, y/z), one row per feature;
+    ``ids`` the track ids (a track id never reappears once its track ends); ``camera_ids``
+    0 for cam0, 1 for cam1.
+    """
+
+    t_ns: int
+    ids: np.ndarray
+    xy: np.ndarray
+    camera_ids: np.ndarray = field(default=None)  # type: ignore[assignment]
+
+    def __post_init__(self) -> None:
+        if self.camera_ids is None:
+            object.__setattr__(self, "camera_ids", np.zeros(len(self.ids), dtype=np.int64))
+
+    def __len__(self) -> int:
+        return len(self.ids)
+
+
+class TrackingState(str, Enum):
+    """What the estimator is doing, as reported in diagnostics."""
+
+    WAITING_FOR_REST = "waiting for rest"
+    INITIALIZING = "initializing"
+    TRACKING = "tracking"
+    RECOVERING = "recovering"
+    LOST = "lost"
+
+
+@dataclass(frozen=True)
+class NavEstimate:
+    """The estimate of one state (a keyframe, or an IMU-rate propagation).
+
+    Conventions: ``R_WB``/``p_WB`` give the body pose in the world (odom) frame, ``v_W`` is
+    the body velocity in world coordinates. ``pose_cov`` is GTSAM's marginal of the Pose3
+    in its body tangent space, order [ω; ρ]; ``vel_cov`` is in world coordinates. Use
+    ``vio_backend.core.covariance`` to turn them into ROS's order and frames.
+    """
+
+    t_ns: int
+    R_WB: np.ndarray
+    p_WB: np.ndarray
+    v_W: np.ndarray
+    bias_acc: np.ndarray
+    bias_gyro: np.ndarray
+    pose_cov: np.ndarray
+    vel_cov: np.ndarray
+    omega_B: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    keyframe_index: int = -1
+
+    @property
+    def v_B(self) -> np.ndarray:
+        """Body velocity expressed in the body frame (nav_msgs/Odometry twist semantics)."""
+        return self.R_WB.T @ self.v_W
