@@ -120,7 +120,7 @@ PARAMETERS: tuple[ParamSpec, ...] = (
        "graph [deg]: low-parallax factors linearize badly.", min=0.0, max=90.0),
     _p("tracks.max_observations", 60, "Oldest observations beyond this are dropped from a track.",
        min=2, max=1000),
-    _p("tracks.outlier_gate_sigma", 3.0, "Observations whose whitened reprojection error exceeds "
+    _p("tracks.outlier_gate_sigma", 4.0, "Observations whose whitened reprojection error exceeds "
        "this [sigma] are removed from their track.", min=0.5),
     _p("tracks.landmark_distance_threshold_m", 40.0, "Triangulations farther than this are "
        "treated as degenerate [m].", min=0.1),

@@ -1,0 +1,443 @@
+"""The estimator: IMU samples and feature frames in, keyframe estimates out.
+
+This is the one object every host drives (the rclpy node, the offline replay, the tests),
+so the node and the replay cannot drift apart. It owns the order of operations:
+
+1. IMU samples go into a buffer; feature frames wait until the IMU covers their stamp.
+2. Before initialization, each frame asks the rest detector about the last IMU window.
+   At rest: gravity gives roll and pitch, the mean gyro gives the bias; yaw and position
+   start at zero.
+3. After it, the keyframe policy picks frames. Each keyframe adds a pose, a velocity and a
+   bias, one CombinedImuFactor preintegrated from the newest bias estimate, and one smart
+   factor per track that has enough observations and parallax.
+4. The backend solves; outliers are gated; the newest state and its marginal covariance
+   are returned. A solver failure or a divergence rebuilds the graph from the last good
+   estimate instead of losing it.
+"""
+from __future__ import annotations
+
+import time
+from collections import deque
+from dataclasses import dataclass
+from typing import Callable
+
+import gtsam
+import numpy as np
+from gtsam.symbol_shorthand import B, V, X
+
+from .config import Config
+from .isam2_backend import Isam2Backend, SolverError
+from .keyframes import KeyframePolicy
+from .imu_buffer import ImuBuffer
+from .preintegration import make_params, preintegrate
+from .rest import RestDetector, gravity_aligned_rotation
+from .smart_factors import SmartFactorBuilder, parallax_deg
+from .tracks import Track, TrackManager
+from .types import FeatureFrame, ImuSample, NavEstimate, TrackingState
+
+# A new observation of a triangulated track is refused before the solve when it is this
+# many times beyond the gate: the IMU-predicted pose is less certain than a solved one.
+PREDICTION_GATE_FACTOR = 3.0
+# After a recovery the state reads RECOVERING for this many keyframes.
+RECOVERY_KEYFRAMES = 5
+# Without any smart factor in the graph for this long, the estimate is IMU-only: LOST.
+LOST_AFTER_NS = 1_000_000_000
+
+
+@dataclass
+class EstimatorStats:
+    """Counters for diagnostics and metrics; they survive resets."""
+
+    keyframes: int = 0
+    frames: int = 0
+    frames_waiting_for_imu: int = 0
+    solver_failures: int = 0
+    divergences: int = 0
+    resets: int = 0
+    outliers_rejected: int = 0
+    tracks_in_graph: int = 0
+    last_solve_ms: float = 0.0
+    last_error: str = ""
+
+
+@dataclass(frozen=True)
+class KeyframeOutput:
+    """One keyframe's result, with the timing the metrics report."""
+
+    estimate: NavEstimate
+    update_ms: float
+    solve_ms: float
+    tracks_in_graph: int
+    features: int
+    reason: str
+
+
+Backend = Isam2Backend
+BackendFactory = Callable[[Config], Backend]
+
+
+def default_backend_factory(cfg: Config) -> Backend:
+    if cfg["backend"] == "isam2":
+        return Isam2Backend(cfg)
+    from .fixed_lag_backend import FixedLagBackend  # noqa: PLC0415 - optional backend
+
+    return FixedLagBackend(cfg)
+
+
+@dataclass
+class _Last:
+    """The newest solved state, used for prediction and as the recovery point."""
+
+    t_ns: int
+    pose: gtsam.Pose3
+    velocity: np.ndarray
+    bias: gtsam.imuBias.ConstantBias
+    pose_cov: np.ndarray
+    vel_cov: np.ndarray
+    index: int = 0
+    joint_cov: np.ndarray | None = None  # 9x9 [pose (body tangent); velocity (world)]
+
+
+class Estimator:
+    """Feed ``add_imu`` and ``add_features`` in any interleaving; read keyframe outputs."""
+
+    def __init__(self, cfg: Config, backend_factory: BackendFactory | None = None) -> None:
+        self.cfg = cfg
+        self._backend_factory = backend_factory or default_backend_factory
+        self.imu = ImuBuffer()
+        self.rest = RestDetector(cfg)
+        self.policy = KeyframePolicy(cfg)
+        self.tracks = TrackManager(cfg["tracks.max_observations"])
+        self.smart = SmartFactorBuilder(cfg)
+        self.pim_params = make_params(cfg)
+        self.stats = EstimatorStats()
+        self.state = TrackingState.WAITING_FOR_REST
+        self.reason = "no IMU data yet"
+        self._pending: deque[FeatureFrame] = deque()
+        self._backend: Backend | None = None
+        self._last: _Last | None = None
+        self._previous: _Last | None = None  # the state before _last: recovery point
+        self._recovered_at = -1
+        self._last_vision_ns: int | None = None
+        self._next_index = 0
+        self._remove_next: list[int] = []
+        self._rest_window_ns = int(cfg["init.rest_window_s"] * 1e9)
+        gyro_var = (cfg["imu.noise_inflation"] * cfg["imu.gyroscope_noise_density"]) ** 2
+        self._gyro_rate_var = gyro_var * cfg["imu.rate_hz"]
+
+    # ------------------------------------------------------------------ inputs
+    def add_imu(self, sample: ImuSample) -> list[KeyframeOutput]:
+        """Buffer one IMU sample; returns keyframes that became computable."""
+        self.imu.add(sample)
+        return self._drain()
+
+    def add_features(self, frame: FeatureFrame) -> list[KeyframeOutput]:
+        """Queue one image's tracks; it is processed once the IMU covers its stamp."""
+        self.stats.frames += 1
+        if self._pending and frame.t_ns <= self._pending[-1].t_ns:
+            return []  # stale or repeated image: its interval would be empty
+        if self._last is not None and frame.t_ns <= self._last.t_ns:
+            return []
+        self._pending.append(frame)
+        return self._drain()
+
+    def reset(self, reason: str) -> None:
+        """Forget everything and wait for rest again (time jumped back, or a user asked)."""
+        self.stats.resets += 1
+        self.imu.clear()
+        self.tracks.clear()
+        self.policy.reset()
+        self._pending.clear()
+        self._backend = None
+        self._last = None
+        self._previous = None
+        self._last_vision_ns = None
+        self._remove_next = []
+        self.state = TrackingState.WAITING_FOR_REST
+        self.reason = reason
+
+    @property
+    def latest(self) -> _Last | None:
+        return self._last
+
+    # ------------------------------------------------------------------ processing
+    def _drain(self) -> list[KeyframeOutput]:
+        out: list[KeyframeOutput] = []
+        while self._pending and self.imu.covers(self._pending[0].t_ns):
+            result = self._process(self._pending.popleft())
+            if result is not None:
+                out.append(result)
+        self.stats.frames_waiting_for_imu = len(self._pending)
+        return out
+
+    def _process(self, frame: FeatureFrame) -> KeyframeOutput | None:
+        if self._last is None:
+            return self._try_initialize(frame)
+        decision = self.policy.decide(frame)
+        if not decision.is_keyframe:
+            return None
+        return self._add_keyframe(frame, decision.reason)
+
+    def _try_initialize(self, frame: FeatureFrame) -> KeyframeOutput | None:
+        t_ns, acc, gyro = self.imu.samples_since(frame.t_ns - self._rest_window_ns)
+        keep = t_ns <= frame.t_ns
+        check = self.rest.check(t_ns[keep], acc[keep], gyro[keep])
+        if not check.at_rest:
+            self.state = TrackingState.WAITING_FOR_REST
+            self.reason = f"waiting for the rig to rest: {check.reason}"
+            self.imu.consume_until(frame.t_ns - self._rest_window_ns)
+            return None
+        start = time.perf_counter()
+        cfg = self.cfg
+        R = gravity_aligned_rotation(check.mean_acc)
+        pose = gtsam.Pose3(gtsam.Rot3(R), np.zeros(3))
+        bias = gtsam.imuBias.ConstantBias(np.zeros(3), check.mean_gyro)
+        rp, yaw = cfg["init.roll_pitch_sigma"], cfg["init.yaw_position_sigma"]
+        rot_cov_world = np.diag([rp**2, rp**2, yaw**2])
+        pose_cov = np.zeros((6, 6))
+        pose_cov[:3, :3] = R.T @ rot_cov_world @ R  # the prior is in body tangent space
+        pose_cov[3:, 3:] = yaw**2 * np.eye(3)
+        vel_cov = cfg["init.velocity_sigma"] ** 2 * np.eye(3)
+        bias_sigmas = np.r_[np.full(3, cfg["init.acc_bias_sigma"]),
+                            np.full(3, cfg["init.gyro_bias_sigma"])]
+        self._backend = self._backend_factory(cfg)
+        self._next_index = 0
+        state = _Last(frame.t_ns, pose, np.zeros(3), bias, pose_cov, vel_cov)
+        output = self._start_graph(state, bias_sigmas, frame, start, "initialized at rest")
+        self.imu.consume_until(frame.t_ns)
+        return output
+
+    def _start_graph(self, state: _Last, bias_sigmas: np.ndarray, frame: FeatureFrame | None,
+                     start: float, reason: str) -> KeyframeOutput:
+        """First keyframe of a (new) graph: priors from ``state``."""
+        k = self._next_index
+        self._next_index += 1
+        factors = gtsam.NonlinearFactorGraph()
+        factors.add(gtsam.PriorFactorPose3(X(k), state.pose,
+                                           gtsam.noiseModel.Gaussian.Covariance(state.pose_cov)))
+        factors.add(gtsam.PriorFactorVector(V(k), state.velocity,
+                                            gtsam.noiseModel.Gaussian.Covariance(state.vel_cov)))
+        factors.add(gtsam.PriorFactorConstantBias(
+            B(k), state.bias, gtsam.noiseModel.Diagonal.Sigmas(bias_sigmas)))
+        values = gtsam.Values()
+        values.insert(X(k), state.pose)
+        values.insert(V(k), state.velocity)
+        values.insert(B(k), state.bias)
+        self._backend.update(factors, values, self._stamps(k, state.t_ns), [])
+        if frame is not None:
+            self.policy.accept(frame)
+            selected = self.tracks.select(frame, self.cfg["tracks.max_features"])
+            self.tracks.observe_keyframe(k, frame, self.smart.pixels(frame.xy), selected)
+        features = len(frame) if frame is not None else 0
+        return self._finish(k, state.t_ns, start, 0.0, features, reason)
+
+    def _stamps(self, k: int, t_ns: int) -> dict[int, float]:
+        t = t_ns * 1e-9
+        return {X(k): t, V(k): t, B(k): t}
+
+    def _add_keyframe(self, frame: FeatureFrame, reason: str) -> KeyframeOutput | None:
+        start = time.perf_counter()
+        last = self._last
+        assert last is not None and self._backend is not None
+        k = self._next_index
+        ts, acc, gyro = self.imu.window(last.t_ns, frame.t_ns)
+        pim = preintegrate(self.pim_params, last.bias, ts, acc, gyro)
+        predicted = pim.predict(gtsam.NavState(last.pose, last.velocity), last.bias)
+        factors = gtsam.NonlinearFactorGraph()
+        factors.add(gtsam.CombinedImuFactor(X(k - 1), V(k - 1), X(k), V(k), B(k - 1), B(k), pim))
+        values = gtsam.Values()
+        values.insert(X(k), predicted.pose())
+        values.insert(V(k), predicted.velocity())
+        values.insert(B(k), last.bias)
+
+        selected = self.tracks.select(frame, self.cfg["tracks.max_features"])
+        uv = self.smart.pixels(frame.xy)
+        self._gate_predicted(frame, uv, selected, predicted.pose())
+        ended = self.tracks.observe_keyframe(k, frame, uv, selected)
+        rotations = self._camera_rotations(k, predicted.pose())
+        remove = list(self._remove_next)
+        grown: list[Track] = []
+        for track in ended:
+            if track.in_graph and track.dirty:
+                remove.append(track.slot)
+                if len(track) >= 2:
+                    factors.add(self.smart.build(track))
+                    grown.append(track)
+        for track in self.tracks.tracks.values():
+            if track.in_graph:
+                if track.dirty:
+                    remove.append(track.slot)
+                    factors.add(self.smart.build(track))
+                    grown.append(track)
+            elif (len(track) >= self.cfg["tracks.min_observations"]
+                  and parallax_deg(track, rotations) >= self.cfg["tracks.min_parallax_deg"]):
+                factors.add(self.smart.build(track))
+                grown.append(track)
+
+        solve_start = time.perf_counter()
+        try:
+            slots = self._backend.update(factors, values, self._stamps(k, frame.t_ns), remove)
+        except SolverError as exc:
+            return self._recover(frame, pim, str(exc), start)
+        solve_ms = (time.perf_counter() - solve_start) * 1e3
+        self._next_index += 1
+        self._remove_next = []
+        for track, slot in zip(grown, slots[1:]):
+            track.slot, track.in_graph, track.dirty = slot, True, False
+        self.imu.consume_until(frame.t_ns)
+        self.policy.accept(frame)
+        self._gate_solved(grown)
+        output = self._finish(k, frame.t_ns, start, solve_ms, len(frame), reason)
+        if output is not None and self._diverged(output.estimate):
+            return self._recover(frame, None, "divergence: " + self.reason, start)
+        return output
+
+    def _camera_rotations(self, k: int, predicted: gtsam.Pose3) -> dict[int, np.ndarray]:
+        R_BC = self.smart.body_P_cam.rotation().matrix()
+        estimate = self._backend.estimate
+        needed = {kf for t in self.tracks.tracks.values() if not t.in_graph for kf in t.keyframes}
+        rotations = {kf: estimate.atPose3(X(kf)).rotation().matrix() @ R_BC
+                     for kf in needed if kf != k and estimate.exists(X(kf))}
+        rotations[k] = predicted.rotation().matrix() @ R_BC
+        return rotations
+
+    def _gate_predicted(self, frame: FeatureFrame, uv: np.ndarray, selected: np.ndarray,
+                        pose: gtsam.Pose3) -> None:
+        """Refuse new observations that are far off their track's triangulated point."""
+        gate = self.cfg["tracks.outlier_gate_sigma"] * PREDICTION_GATE_FACTOR
+        R_WC, p_WC = self.smart.camera_poses([pose])
+        for i in np.flatnonzero(selected):
+            track = self.tracks.tracks.get(int(frame.ids[i]))
+            if track is None or track.point_W is None:
+                continue
+            if self.smart.whitened_errors(track.point_W, R_WC, p_WC, uv[i:i + 1])[0] > gate:
+                selected[i] = False
+                self.stats.outliers_rejected += 1
+
+    def _gate_solved(self, tracks: list[Track]) -> None:
+        """After the solve: drop each track's worst observation beyond the gate.
+
+        The track is marked dirty, so the next update replaces its factor; a track left
+        with fewer than two observations is removed from the graph.
+        """
+        gate = self.cfg["tracks.outlier_gate_sigma"]
+        estimate = self._backend.estimate
+        for track in tracks:
+            rep = self.smart.reprojection(track, estimate)
+            if rep.point_W is None:
+                continue
+            track.point_W = rep.point_W
+            worst = int(np.argmax(rep.whitened))
+            if rep.whitened[worst] > gate:
+                track.remove_observation(track.keyframes[worst])
+                track.point_W = None
+                self.stats.outliers_rejected += 1
+                if len(track) < 2:
+                    self._remove_next.append(track.slot)
+                    track.in_graph, track.slot = False, None
+
+    def _finish(self, k: int, t_ns: int, start: float, solve_ms: float, features: int,
+                reason: str) -> KeyframeOutput:
+        estimate = self._backend.estimate
+        pose = estimate.atPose3(X(k))
+        velocity = np.asarray(estimate.atVector(V(k)))
+        bias = estimate.atConstantBias(B(k))
+        joint = self._backend.joint_covariance([X(k), V(k)])
+        self._previous = self._last
+        self._last = _Last(t_ns, pose, velocity, bias, joint[:6, :6], joint[6:, 6:], k,
+                           joint_cov=joint)
+        self.stats.keyframes += 1
+        self.stats.last_solve_ms = solve_ms
+        self.stats.tracks_in_graph = len(self.tracks.in_graph())
+        self._update_state(k, t_ns)
+        nav = self.nav_estimate()
+        return KeyframeOutput(nav, (time.perf_counter() - start) * 1e3, solve_ms,
+                              self.stats.tracks_in_graph, features, reason)
+
+    def _update_state(self, k: int, t_ns: int) -> None:
+        """TRACKING while vision constrains the newest state; LOST after a second without."""
+        if self.stats.tracks_in_graph > 0:
+            self._last_vision_ns = t_ns
+        if self.state == TrackingState.RECOVERING and k - self._recovered_at < RECOVERY_KEYFRAMES:
+            return
+        if self._last_vision_ns is None:
+            self.state, self.reason = (TrackingState.INITIALIZING,
+                                       "waiting for tracks with enough parallax")
+        elif t_ns - self._last_vision_ns > LOST_AFTER_NS:
+            self.state, self.reason = TrackingState.LOST, "no usable tracks: IMU only"
+        else:
+            self.state, self.reason = TrackingState.TRACKING, "tracking"
+
+    def nav_estimate(self) -> NavEstimate:
+        """The newest keyframe's state in the core's conventions (see NavEstimate)."""
+        last = self._last
+        assert last is not None
+        omega = np.zeros(3)
+        ts, _, gyro = self.imu.samples_since(last.t_ns - 1)
+        if len(ts):
+            omega = gyro[0] - last.bias.gyroscope()
+        return NavEstimate(
+            t_ns=last.t_ns, R_WB=last.pose.rotation().matrix(), p_WB=np.asarray(last.pose.translation()),
+            v_W=last.velocity, bias_acc=np.asarray(last.bias.accelerometer()),
+            bias_gyro=np.asarray(last.bias.gyroscope()), pose_cov=last.pose_cov,
+            vel_cov=last.vel_cov, omega_B=omega, keyframe_index=last.index)
+
+    @property
+    def gyro_rate_variance(self) -> float:
+        """Variance of one bias-corrected gyro reading [rad²/s²] (for twist covariance)."""
+        return self._gyro_rate_var
+
+    # ------------------------------------------------------------------ recovery
+    def _diverged(self, est: NavEstimate) -> bool:
+        cfg = self.cfg
+        checks = [
+            (np.linalg.norm(est.v_W) > cfg["recovery.max_speed"],
+             f"speed {np.linalg.norm(est.v_W):.1f} m/s"),
+            (np.linalg.norm(est.bias_acc) > cfg["recovery.max_acc_bias"],
+             f"accelerometer bias {np.linalg.norm(est.bias_acc):.2f} m/s^2"),
+            (np.linalg.norm(est.bias_gyro) > cfg["recovery.max_gyro_bias"],
+             f"gyro bias {np.linalg.norm(est.bias_gyro):.2f} rad/s"),
+            (not np.all(np.isfinite(est.pose_cov)), "non-finite covariance"),
+        ]
+        for bad, why in checks:
+            if bad:
+                self.reason = why
+                return True
+        return False
+
+    def _recover(self, frame: FeatureFrame, pim: gtsam.PreintegratedCombinedMeasurements | None,
+                 why: str, start: float) -> KeyframeOutput | None:
+        """Rebuild the graph at ``frame`` from the last good state, propagated by the IMU."""
+        if why.startswith("divergence"):
+            self.stats.divergences += 1
+            good = self._previous
+        else:
+            self.stats.solver_failures += 1
+            good = self._last
+        self.stats.last_error = why
+        self.state = TrackingState.RECOVERING
+        self.reason = f"recovering from {why}"
+        assert good is not None
+        ts, acc, gyro = self.imu.window(good.t_ns, frame.t_ns) if good.t_ns < frame.t_ns else (
+            None, None, None)
+        pose, velocity = good.pose, good.velocity
+        if ts is not None:
+            pim = preintegrate(self.pim_params, good.bias, ts, acc, gyro)
+            nav = pim.predict(gtsam.NavState(good.pose, good.velocity), good.bias)
+            pose, velocity = nav.pose(), nav.velocity()
+        inflate = 10.0
+        state = _Last(frame.t_ns, pose, np.asarray(velocity), good.bias,
+                      inflate * good.pose_cov + 1e-6 * np.eye(6),
+                      inflate * good.vel_cov + 1e-4 * np.eye(3))
+        bias_sigmas = 2.0 * np.r_[np.full(3, self.cfg["init.acc_bias_sigma"]),
+                                  np.full(3, self.cfg["init.gyro_bias_sigma"])]
+        self._backend = self._backend_factory(self.cfg)
+        self.tracks.clear()
+        self.policy.reset()
+        self._remove_next = []
+        self._recovered_at = self._next_index
+        reason = self.reason
+        output = self._start_graph(state, bias_sigmas, frame, start, reason)
+        self.state, self.reason = TrackingState.RECOVERING, reason
+        self.imu.consume_until(frame.t_ns)
+        return output

@@ -1,0 +1,72 @@
+"""iSAM2 incremental full smoothing behind the estimator's backend interface.
+
+The estimator never mutates a factor that is already inside iSAM2 (that corrupts its
+variable index, gtsam #1976): a grown smart factor is passed as a new factor and the old
+one is removed by slot in the same update. Slots of the new factors are read back from
+the update's result every time. With ``findUnusedFactorSlots`` iSAM2 reuses removed
+slots in later updates, so the factor table does not grow by one entry per smart-factor
+update.
+"""
+from __future__ import annotations
+
+import gtsam
+import numpy as np
+
+from .config import Config
+
+
+class SolverError(RuntimeError):
+    """A solve failed (GTSAM raised). The estimator recovers from this; it carries why."""
+
+
+def isam2_params(cfg: Config) -> gtsam.ISAM2Params:
+    params = gtsam.ISAM2Params()
+    params.setRelinearizeThreshold(cfg["isam2.relinearize_threshold"])
+    params.relinearizeSkip = cfg["isam2.relinearize_skip"]
+    params.findUnusedFactorSlots = cfg["isam2.find_unused_factor_slots"]
+    params.setFactorization(cfg["isam2.factorization"])
+    return params
+
+
+class Isam2Backend:
+    """Holds the whole graph; ``timestamps`` are accepted for interface parity and unused."""
+
+    name = "isam2"
+
+    def __init__(self, cfg: Config) -> None:
+        self._params = isam2_params(cfg)
+        self.isam = gtsam.ISAM2(self._params)
+        self._estimate = gtsam.Values()
+
+    def update(self, factors: gtsam.NonlinearFactorGraph, values: gtsam.Values,
+               timestamps: dict[int, float], remove: list[int]) -> list[int]:
+        """Add factors and values, remove factors by slot; returns the new factors' slots."""
+        del timestamps
+        update_params = gtsam.ISAM2UpdateParams()
+        update_params.removeFactorIndices = list(remove)
+        try:
+            result = self.isam.update(factors, values, update_params)
+            self._estimate = self.isam.calculateEstimate()
+        except (RuntimeError, ValueError) as exc:
+            raise SolverError(str(exc).splitlines()[0] if str(exc) else type(exc).__name__) \
+                from exc
+        return list(result.getNewFactorsIndices())
+
+    @property
+    def estimate(self) -> gtsam.Values:
+        return self._estimate
+
+    def joint_covariance(self, keys: list[int]) -> np.ndarray:
+        """Joint marginal covariance of ``keys``, blocks in the order given (one solve for
+        all of them, cheaper than one marginal per key)."""
+        key_vector = gtsam.KeyVector()
+        for key in keys:
+            key_vector.append(key)
+        try:
+            joint = self.isam.jointMarginalCovariance(key_vector)
+            return np.block([[joint.at(a, b) for b in keys] for a in keys])
+        except (RuntimeError, ValueError) as exc:
+            raise SolverError(f"marginal covariance failed: {exc}") from exc
+
+    def num_factors(self) -> int:
+        return self.isam.getFactorsUnsafe().size()

@@ -1,0 +1,63 @@
+"""When an image becomes a keyframe: time, parallax and tracked-feature count.
+
+Every keyframe adds a pose, a velocity and a bias to the graph, so keyframes are taken
+only when they bring information (the features moved enough, or many tracks were lost)
+or when the IMU interval grows long (preintegration noise and bias drift grow with it).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .config import Config
+from .types import FeatureFrame
+
+
+@dataclass(frozen=True)
+class KeyframeDecision:
+    is_keyframe: bool
+    reason: str
+    parallax_px: float
+    tracked_ratio: float
+
+
+class KeyframePolicy:
+    """Compares each image with the last keyframe's features."""
+
+    def __init__(self, cfg: Config) -> None:
+        self.min_interval_ns = int(cfg["keyframe.min_interval_s"] * 1e9)
+        self.max_interval_ns = int(cfg["keyframe.max_interval_s"] * 1e9)
+        self.min_parallax_px = cfg["keyframe.min_parallax_px"]
+        self.min_tracked_ratio = cfg["keyframe.min_tracked_ratio"]
+        self.focal = float(np.mean(cfg["camera.intrinsics"][:2]))
+        self._last_t: int | None = None
+        self._last_xy: dict[int, np.ndarray] = {}
+
+    def reset(self) -> None:
+        self._last_t = None
+        self._last_xy = {}
+
+    def decide(self, frame: FeatureFrame) -> KeyframeDecision:
+        if self._last_t is None:
+            return KeyframeDecision(True, "first", 0.0, 1.0)
+        dt = frame.t_ns - self._last_t
+        common = [(self._last_xy[int(t)], frame.xy[i]) for i, t in enumerate(frame.ids)
+                  if int(t) in self._last_xy]
+        ratio = len(common) / max(len(self._last_xy), 1)
+        parallax = (float(np.mean([np.linalg.norm(a - b) for a, b in common])) * self.focal
+                    if common else 0.0)
+        if dt < self.min_interval_ns:
+            return KeyframeDecision(False, "too soon", parallax, ratio)
+        if dt >= self.max_interval_ns:
+            return KeyframeDecision(True, "time", parallax, ratio)
+        if parallax >= self.min_parallax_px:
+            return KeyframeDecision(True, "parallax", parallax, ratio)
+        if self._last_xy and ratio < self.min_tracked_ratio:
+            return KeyframeDecision(True, "tracks lost", parallax, ratio)
+        return KeyframeDecision(False, "no new information", parallax, ratio)
+
+    def accept(self, frame: FeatureFrame) -> None:
+        """Make ``frame`` the reference for the next decisions."""
+        self._last_t = frame.t_ns
+        self._last_xy = {int(t): frame.xy[i] for i, t in enumerate(frame.ids)}
