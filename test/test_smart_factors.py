@@ -1,0 +1,140 @@
+"""Smart projection factors on the installed wheel: thresholds in force, no silent
+degeneracy, and the replace-by-slot protocol inside iSAM2."""
+import gtsam
+import numpy as np
+import pytest
+from gtsam.symbol_shorthand import X
+
+from vio_backend.core.config import Config
+from vio_backend.core.isam2_backend import Isam2Backend
+from vio_backend.core.smart_factors import SmartFactorBuilder, parallax_deg
+from vio_backend.core.tracks import Track
+
+CFG = Config()
+
+
+def _poses(n=4, baseline=0.15):
+    """Body poses moving sideways (body y), the camera (EuRoC T_BC) looking along body z."""
+    return [gtsam.Pose3(gtsam.Rot3(), np.array([0.0, baseline * i, 0.0])) for i in range(n)]
+
+
+def _track(builder, poses, point_W, offsets=None):
+    track = Track(1)
+    R_WC, p_WC = builder.camera_poses(poses)
+    for i in range(len(poses)):
+        p_C = R_WC[i].T @ (point_W - p_WC[i])
+        xy = p_C[:2] / p_C[2]
+        uv = builder.pixels(xy[None])[0]
+        if offsets is not None:
+            uv = uv + offsets[i]
+            xy = np.linalg.solve(CFG.K[:2, :2], uv - CFG.K[:2, 2])
+        track.add(i, xy, uv)
+    return track
+
+
+def _values(poses):
+    values = gtsam.Values()
+    for i, pose in enumerate(poses):
+        values.insert(X(i), pose)
+    return values
+
+
+POINT = np.array([0.3, 0.4, 5.0])
+
+
+def test_dynamic_outlier_threshold_is_a_float_in_force():
+    poses = _poses(3)
+    offsets = [np.zeros(2), np.zeros(2), np.array([20.0, 0.0])]
+    for threshold, status in [(5.0, "outlier"), (2.5, "outlier"), (100.0, "valid")]:
+        builder = SmartFactorBuilder(CFG.with_values(
+            {"tracks.dynamic_outlier_rejection_px": threshold}))
+        track = _track(builder, poses, POINT, offsets)
+        assert builder.reprojection(track, _values(poses)).status == status
+        error = builder.build(track).error(_values(poses))
+        assert (error > 1.0) == (status == "valid")
+
+
+def test_landmark_distance_threshold_is_a_float_in_force():
+    poses = _poses(3)
+    distance = np.linalg.norm(POINT - np.array([0.0, 0.15, 0.0]))
+    for threshold, status in [(distance - 0.5, "far point"), (distance + 0.5, "valid")]:
+        builder = SmartFactorBuilder(CFG.with_values(
+            {"tracks.landmark_distance_threshold_m": threshold}))
+        track = _track(builder, poses, POINT)
+        assert builder.reprojection(track, _values(poses)).status == status
+
+
+def test_pixel_calibration_makes_vision_constrain_the_pose():
+    """A perturbed pose gives a large error; with a unit calibration and normalized
+    measurements (the trap) the default rank tolerance makes the same track degenerate."""
+    poses = _poses(4)
+    builder = SmartFactorBuilder(CFG)
+    track = _track(builder, poses, POINT)
+    perturbed = list(poses)
+    perturbed[3] = poses[3].retract(np.array([0.0, 0.0, 0.0, 0.05, 0.0, 0.0]))
+    assert builder.build(track).error(_values(perturbed)) > 1.0
+
+    unit = gtsam.SmartProjectionPoseFactorCal3_S2(
+        gtsam.noiseModel.Isotropic.Sigma(2, 1.0 / 458.0), gtsam.Cal3_S2(1, 1, 0, 0, 0),
+        builder.body_P_cam, builder.params)
+    for kf, xy in zip(track.keyframes, track.xy):
+        unit.add(np.asarray(xy), X(kf))
+    assert unit.point(_values(perturbed)).degenerate()
+    assert unit.error(_values(perturbed)) == 0.0
+
+
+def test_whitened_errors_match_gtsam_camera_projection():
+    builder = SmartFactorBuilder(CFG)
+    poses = [gtsam.Pose3(gtsam.Rot3.Ypr(0.1 * i, -0.05, 0.02 * i), np.array([0.1, 0.2 * i, 0.0]))
+             for i in range(3)]
+    uv = np.array([[300.0, 200.0], [310.0, 190.0], [290.0, 250.0]])
+    R_WC, p_WC = builder.camera_poses(poses)
+    ours = builder.whitened_errors(POINT, R_WC, p_WC, uv)
+    for i, pose in enumerate(poses):
+        camera = gtsam.PinholeCameraCal3_S2(pose.compose(builder.body_P_cam), builder.K)
+        ref = np.linalg.norm(camera.project(POINT) - uv[i]) / CFG["camera.pixel_sigma"]
+        assert ours[i] == pytest.approx(ref, rel=1e-9)
+
+
+def test_parallax_is_rotation_compensated():
+    builder = SmartFactorBuilder(CFG)
+    # rotation about the camera centre: rays in the world are identical, parallax 0
+    # although pixels move
+    t_BC = CFG.T_BC[:3, 3]
+    rotating = [gtsam.Pose3(gtsam.Rot3.Rz(0.1 * i), -gtsam.Rot3.Rz(0.1 * i).matrix() @ t_BC)
+                for i in range(3)]
+    track = _track(builder, rotating, POINT)
+    R_WC, _ = builder.camera_poses(rotating)
+    rotations = dict(enumerate(R_WC))
+    assert parallax_deg(track, rotations) < 1e-6
+    # translation by 0.3 m at 5 m depth: about 3.4 deg
+    moving = _poses(3)
+    track = _track(builder, moving, POINT)
+    R_WC, _ = builder.camera_poses(moving)
+    assert parallax_deg(track, dict(enumerate(R_WC))) == pytest.approx(
+        np.degrees(np.arctan2(0.3, 5.0)), abs=0.2)
+
+
+@pytest.mark.parametrize("reuse", [True, False])
+def test_isam2_replaces_factors_by_slot(reuse):
+    """A grown factor goes in as new while the old slot is removed; with
+    findUnusedFactorSlots the freed slot is reused by a later update."""
+    backend = Isam2Backend(CFG.with_values({"isam2.find_unused_factor_slots": reuse}))
+    noise = gtsam.noiseModel.Isotropic.Sigma(6, 0.1)
+    graph = gtsam.NonlinearFactorGraph()
+    values = gtsam.Values()
+    graph.add(gtsam.PriorFactorPose3(X(0), gtsam.Pose3(), noise))
+    graph.add(gtsam.BetweenFactorPose3(X(0), X(1), gtsam.Pose3(), noise))
+    values.insert(X(0), gtsam.Pose3())
+    values.insert(X(1), gtsam.Pose3())
+    assert backend.update(graph, values, {}, []) == [0, 1]
+    target = gtsam.Pose3(gtsam.Rot3(), np.array([1.0, 0.0, 0.0]))
+    graph = gtsam.NonlinearFactorGraph()
+    graph.add(gtsam.BetweenFactorPose3(X(0), X(1), target, noise))
+    assert backend.update(graph, gtsam.Values(), {}, [1]) == [2]  # slot 1 freed now
+    assert np.allclose(backend.estimate.atPose3(X(1)).translation(), [1.0, 0.0, 0.0], atol=1e-6)
+    graph = gtsam.NonlinearFactorGraph()
+    graph.add(gtsam.PriorFactorPose3(X(1), target, noise))
+    slots = backend.update(graph, gtsam.Values(), {}, [])
+    assert slots == ([1] if reuse else [3])
+    assert backend.num_factors() == (3 if reuse else 4)
