@@ -91,8 +91,6 @@ def _to_evo(t_ns: np.ndarray, positions: np.ndarray, quats_xyzw: np.ndarray,
     Subtracting a common origin in integer nanoseconds first keeps the float seconds
     exact to the nanosecond; epoch stamps (~1.4e9 s) would lose about 0.2 µs.
     """
-    if len(t_ns) == 0:
-        raise ValueError("trajectory is empty")
     return PoseTrajectory3D(positions_xyz=positions,
                             orientations_quat_wxyz=quats_xyzw[:, [3, 0, 1, 2]],
                             timestamps=(t_ns - t0_ns) / 1e9)
