@@ -30,6 +30,7 @@ from .isam2_backend import Isam2Backend, SolverError
 from .keyframes import KeyframePolicy
 from .imu_buffer import ImuBuffer
 from .preintegration import make_params, preintegrate
+from .propagation import ImuPropagator
 from .rest import RestDetector, gravity_aligned_rotation
 from .smart_factors import SmartFactorBuilder, parallax_deg
 from .tracks import Track, TrackManager
@@ -110,6 +111,7 @@ class Estimator:
         self.tracks = TrackManager(cfg["tracks.max_observations"])
         self.smart = SmartFactorBuilder(cfg)
         self.pim_params = make_params(cfg)
+        self.propagator = ImuPropagator(self.pim_params)
         self.stats = EstimatorStats()
         self.state = TrackingState.WAITING_FOR_REST
         self.reason = "no IMU data yet"
@@ -351,6 +353,7 @@ class Estimator:
         self.stats.tracks_in_graph = len(self.tracks.in_graph())
         self._update_state(k, t_ns)
         nav = self.nav_estimate()
+        self.propagator.reset(nav, joint)
         return KeyframeOutput(nav, (time.perf_counter() - start) * 1e3, solve_ms,
                               self.stats.tracks_in_graph, features, reason)
 
@@ -381,6 +384,12 @@ class Estimator:
             v_W=last.velocity, bias_acc=np.asarray(last.bias.accelerometer()),
             bias_gyro=np.asarray(last.bias.gyroscope()), pose_cov=last.pose_cov,
             vel_cov=last.vel_cov, omega_B=omega, keyframe_index=last.index)
+
+    def imu_estimate(self) -> NavEstimate | None:
+        """The newest keyframe state propagated to the newest IMU sample (IMU rate)."""
+        if self._last is None:
+            return None
+        return self.propagator.predict(self.imu)
 
     @property
     def gyro_rate_variance(self) -> float:
