@@ -49,5 +49,6 @@ def test_duplicates_non_finite_and_late_samples():
     buf.consume_until(15 * MS)
     # older than the last cut: would be integrated twice, refused
     assert not buf.add(ImuSample(14 * MS, np.zeros(3), np.zeros(3)))
-    assert buf.counters.out_of_order == 2
+    assert buf.counters.late_accepted == 1
+    assert buf.counters.out_of_order_dropped == 1
     assert buf.covers(20 * MS) and not buf.covers(21 * MS)

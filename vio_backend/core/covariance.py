@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from .types import NavEstimate
+
 # Row i of the ROS vector is element ROS_FROM_GTSAM[i] of the GTSAM vector.
 ROS_FROM_GTSAM = np.array([3, 4, 5, 0, 1, 2])
 
@@ -50,3 +52,10 @@ def twist_cov_ros(vel_cov_W: np.ndarray, R_WB: np.ndarray, gyro_var: np.ndarray)
     g = np.asarray(gyro_var, dtype=float)
     cov[3:, 3:] = np.diag(g) if g.ndim == 1 else g
     return 0.5 * (cov + cov.T)
+
+
+def odometry_covariances(est: NavEstimate, gyro_rate_var: float) -> tuple[np.ndarray, np.ndarray]:
+    """(pose, twist) covariances of an estimate, both 6x6 in ROS order and frames."""
+    pose = pose_cov_gtsam_to_ros(est.pose_cov, est.R_WB)
+    twist = twist_cov_ros(est.vel_cov, est.R_WB, np.full(3, gyro_rate_var))
+    return pose, twist

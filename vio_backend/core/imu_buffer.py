@@ -21,7 +21,8 @@ class ImuCounters:
     """What the buffer refused, for diagnostics."""
 
     duplicates: int = 0
-    out_of_order: int = 0
+    out_of_order_dropped: int = 0  # older than the last cut: already integrated past
+    late_accepted: int = 0  # out of order but not yet integrated: inserted in order
     non_finite: int = 0
 
 
@@ -56,7 +57,7 @@ class ImuBuffer:
             return False
         t = int(sample.t_ns)
         if self._consumed_until is not None and t <= self._consumed_until:
-            self.counters.out_of_order += 1
+            self.counters.out_of_order_dropped += 1
             return False
         if not self._t or t > self._t[-1]:
             self._t.append(t)
@@ -67,7 +68,7 @@ class ImuBuffer:
         if self._t[i] == t:
             self.counters.duplicates += 1
             return False
-        self.counters.out_of_order += 1  # late but still usable: inserted in order
+        self.counters.late_accepted += 1
         self._t.insert(i, t)
         self._acc.insert(i, acc)
         self._gyro.insert(i, gyro)
