@@ -58,6 +58,12 @@ vio_backend:
       velocity_sigma: 0.02
       roll_pitch_sigma: 0.01
       yaw_position_sigma: 0.001
+    zupt:
+      enabled: true
+      max_flow_px: 3.0
+      velocity_sigma: 0.01
+      position_sigma: 0.002
+      rotation_sigma: 0.002
     keyframe:
       min_interval_s: 0.1
       max_interval_s: 0.3
@@ -68,7 +74,7 @@ vio_backend:
       min_observations: 3
       min_parallax_deg: 1.0
       max_observations: 60
-      outlier_gate_sigma: 3.0
+      outlier_gate_sigma: 4.0
       landmark_distance_threshold_m: 40.0
       dynamic_outlier_rejection_px: 10.0
       rank_tolerance: 1.0

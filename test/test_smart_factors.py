@@ -7,7 +7,7 @@ from gtsam.symbol_shorthand import X
 
 from vio_backend.core.config import Config
 from vio_backend.core.isam2_backend import Isam2Backend
-from vio_backend.core.smart_factors import SmartFactorBuilder, parallax_deg
+from vio_backend.core.smart_factors import SmartFactorBuilder, triangulation_angle_deg
 from vio_backend.core.tracks import Track
 
 CFG = Config()
@@ -96,23 +96,21 @@ def test_whitened_errors_match_gtsam_camera_projection():
         assert ours[i] == pytest.approx(ref, rel=1e-9)
 
 
-def test_parallax_is_rotation_compensated():
+def test_parallax_is_the_triangulation_angle():
     builder = SmartFactorBuilder(CFG)
-    # rotation about the camera centre: rays in the world are identical, parallax 0
-    # although pixels move
+    # rotation about the camera centre: no baseline, so no triangulation (and no parallax)
+    # although the pixels move
     t_BC = CFG.T_BC[:3, 3]
     rotating = [gtsam.Pose3(gtsam.Rot3.Rz(0.1 * i), -gtsam.Rot3.Rz(0.1 * i).matrix() @ t_BC)
                 for i in range(3)]
     track = _track(builder, rotating, POINT)
-    R_WC, _ = builder.camera_poses(rotating)
-    rotations = dict(enumerate(R_WC))
-    assert parallax_deg(track, rotations) < 1e-6
+    assert builder.reprojection(track, _values(rotating)).point_W is None
     # translation by 0.3 m at 5 m depth: about 3.4 deg
     moving = _poses(3)
-    track = _track(builder, moving, POINT)
-    R_WC, _ = builder.camera_poses(moving)
-    assert parallax_deg(track, dict(enumerate(R_WC))) == pytest.approx(
-        np.degrees(np.arctan2(0.3, 5.0)), abs=0.2)
+    rep = builder.reprojection(_track(builder, moving, POINT), _values(moving))
+    assert rep.parallax_deg == pytest.approx(np.degrees(np.arctan2(0.3, 5.0)), abs=0.2)
+    _, centers = builder.camera_poses(moving)
+    assert triangulation_angle_deg(POINT, centers) == pytest.approx(rep.parallax_deg, abs=1e-6)
 
 
 @pytest.mark.parametrize("reuse", [True, False])

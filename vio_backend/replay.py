@@ -23,7 +23,7 @@ from .core.estimator import Estimator, KeyframeOutput
 from .core.geometry import rot_to_quat
 from .eval.plots import plot_trajectory
 from .eval.report import build_metrics, format_summary, write_metrics
-from .io.bag import BagError, BagWriter, bag_summary, read_messages
+from .io.bag import BagError, BagSummary, BagWriter, bag_summary, read_messages
 from .io.groundtruth import Trajectory, read_trajectory, write_tum
 from .io.inputs import InputAdapter
 from .io.messages import RosbagsTypes, odometry_msg, posestamped_to_pose
@@ -84,14 +84,14 @@ def trajectory_of(outputs: list[KeyframeOutput]) -> Trajectory:
                       velocities=np.array([e.v_W for e in est]).reshape(-1, 3))
 
 
-def _check_topics(bag: Path) -> dict[str, Any]:
+def _check_topics(bag: Path) -> BagSummary:
     summary = bag_summary(bag)
-    topics = summary["topics"]
+    topics = summary.topics
     for topic, msgtype in REQUIRED.items():
         if topic not in topics:
             raise BagError(f"{bag}: no {topic} topic (has: {', '.join(sorted(topics)) or 'none'})")
-        if topics[topic]["type"] != msgtype:
-            raise BagError(f"{bag}: {topic} has type {topics[topic]['type']}, expected {msgtype}")
+        if topics[topic].msgtype != msgtype:
+            raise BagError(f"{bag}: {topic} has type {topics[topic].msgtype}, expected {msgtype}")
     return summary
 
 
@@ -115,10 +115,10 @@ def run_replay(bag: str | Path, out_dir: str | Path, cfg: Config,
     adapter = InputAdapter(estimator, warn=record)
     outputs: list[KeyframeOutput] = []
     gt_rows: list[tuple[int, np.ndarray, np.ndarray]] = []
-    topics = [TOPIC_IMU, TOPIC_FEATURES]
-    if reference is None and TOPIC_GROUNDTRUTH in summary["topics"]:
-        topics.append(TOPIC_GROUNDTRUTH)
-    progress = Progress(summary["duration_s"], stream)
+    topics: dict[str, str | None] = dict(REQUIRED)
+    if reference is None and TOPIC_GROUNDTRUTH in summary.topics:
+        topics[TOPIC_GROUNDTRUTH] = "geometry_msgs/msg/PoseStamped"
+    progress = Progress(summary.duration_s, stream)
     t_first: int | None = None
     error = None
     start = time.perf_counter()
@@ -136,7 +136,7 @@ def run_replay(bag: str | Path, out_dir: str | Path, cfg: Config,
     except BagError as exc:
         error = str(exc)
     wall = time.perf_counter() - start
-    progress.update(summary["duration_s"] if error is None else 0.0, len(outputs), force=True)
+    progress.update(summary.duration_s if error is None else 0.0, len(outputs), force=True)
     progress.close()
 
     if reference is None and gt_rows:
@@ -144,7 +144,7 @@ def run_replay(bag: str | Path, out_dir: str | Path, cfg: Config,
         reference = Trajectory(np.array([r[0] for r in gt_rows], dtype=np.int64),
                                np.array([r[1] for r in gt_rows]), np.array([r[2] for r in gt_rows]))
     metrics = _write_outputs(out_dir, outputs, estimator, adapter, reference, wall,
-                             summary["duration_s"], error)
+                             summary.duration_s, error)
     return ReplayResult(out_dir, outputs, metrics, error, warnings)
 
 

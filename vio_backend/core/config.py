@@ -104,10 +104,20 @@ PARAMETERS: tuple[ParamSpec, ...] = (
     _p("init.roll_pitch_sigma", 0.01, "Prior sigma of initial roll and pitch [rad].", min=1e-6),
     _p("init.yaw_position_sigma", 1.0e-3, "Prior sigma fixing the gauge: initial yaw [rad] and "
        "position [m].", min=1e-9),
+    # --- Zero-velocity update at rest ---
+    _p("zupt.enabled", True, "Constrain velocity and motion to zero while the rig rests "
+       "(IMU statistics at rest and image features not moving)."),
+    _p("zupt.max_flow_px", 3.0, "Median feature displacement since the last keyframe below "
+       "which the images agree with rest [px].", min=0.0),
+    _p("zupt.velocity_sigma", 0.01, "Sigma of the zero-velocity prior [m/s].", min=1e-6),
+    _p("zupt.position_sigma", 0.002, "Sigma of the no-motion position change between two "
+       "keyframes at rest [m].", min=1e-6),
+    _p("zupt.rotation_sigma", 0.002, "Sigma of the no-motion rotation between two keyframes at "
+       "rest [rad].", min=1e-6),
     # --- Keyframes ---
     _p("keyframe.min_interval_s", 0.1, "No two keyframes closer than this [s].", min=0.0),
     _p("keyframe.max_interval_s", 0.3, "A keyframe at least this often [s].", min=0.01, max=10.0),
-    _p("keyframe.min_parallax_px", 8.0, "Mean feature displacement since the last keyframe that "
+    _p("keyframe.min_parallax_px", 8.0, "Median feature displacement since the last keyframe that "
        "triggers a keyframe [px].", min=0.0),
     _p("keyframe.min_tracked_ratio", 0.6, "A keyframe is taken when fewer than this fraction of "
        "the last keyframe's tracks are still seen.", min=0.0, max=1.0),

@@ -27,12 +27,12 @@ from gtsam.symbol_shorthand import B, V, X
 
 from .config import Config
 from .isam2_backend import Isam2Backend, SolverError
-from .keyframes import KeyframePolicy
+from .keyframes import KeyframeDecision, KeyframePolicy
 from .imu_buffer import ImuBuffer
 from .preintegration import make_params, preintegrate
 from .propagation import ImuPropagator
 from .rest import RestDetector, gravity_aligned_rotation
-from .smart_factors import SmartFactorBuilder, parallax_deg
+from .smart_factors import SmartFactorBuilder
 from .tracks import Track, TrackManager
 from .types import FeatureFrame, ImuSample, NavEstimate, TrackingState
 
@@ -56,6 +56,7 @@ class EstimatorStats:
     divergences: int = 0
     resets: int = 0
     outliers_rejected: int = 0
+    zero_velocity_updates: int = 0
     tracks_in_graph: int = 0
     last_solve_ms: float = 0.0
     last_error: str = ""
@@ -105,7 +106,7 @@ class Estimator:
     def __init__(self, cfg: Config, backend_factory: BackendFactory | None = None) -> None:
         self.cfg = cfg
         self._backend_factory = backend_factory or default_backend_factory
-        self.imu = ImuBuffer()
+        self.imu = ImuBuffer(retain_ns=int(cfg["init.rest_window_s"] * 1e9))
         self.rest = RestDetector(cfg)
         self.policy = KeyframePolicy(cfg)
         self.tracks = TrackManager(cfg["tracks.max_observations"])
@@ -178,7 +179,7 @@ class Estimator:
         decision = self.policy.decide(frame)
         if not decision.is_keyframe:
             return None
-        return self._add_keyframe(frame, decision.reason)
+        return self._add_keyframe(frame, decision)
 
     def _try_initialize(self, frame: FeatureFrame) -> KeyframeOutput | None:
         t_ns, acc, gyro = self.imu.samples_since(frame.t_ns - self._rest_window_ns)
@@ -193,7 +194,11 @@ class Estimator:
         cfg = self.cfg
         R = gravity_aligned_rotation(check.mean_acc)
         pose = gtsam.Pose3(gtsam.Rot3(R), np.zeros(3))
-        bias = gtsam.imuBias.ConstantBias(np.zeros(3), check.mean_gyro)
+        # At rest only the accelerometer bias along gravity is observable: the reading's
+        # norm minus g. Left at zero it would read as a vertical acceleration.
+        up = check.mean_acc / np.linalg.norm(check.mean_acc)
+        acc_bias = (np.linalg.norm(check.mean_acc) - cfg["imu.gravity"]) * up
+        bias = gtsam.imuBias.ConstantBias(acc_bias, check.mean_gyro)
         rp, yaw = cfg["init.roll_pitch_sigma"], cfg["init.yaw_position_sigma"]
         rot_cov_world = np.diag([rp**2, rp**2, yaw**2])
         pose_cov = np.zeros((6, 6))
@@ -237,7 +242,8 @@ class Estimator:
         t = t_ns * 1e-9
         return {X(k): t, V(k): t, B(k): t}
 
-    def _add_keyframe(self, frame: FeatureFrame, reason: str) -> KeyframeOutput | None:
+    def _add_keyframe(self, frame: FeatureFrame,
+                      decision: KeyframeDecision) -> KeyframeOutput | None:
         start = time.perf_counter()
         last = self._last
         assert last is not None and self._backend is not None
@@ -251,12 +257,14 @@ class Estimator:
         values.insert(X(k), predicted.pose())
         values.insert(V(k), predicted.velocity())
         values.insert(B(k), last.bias)
+        if self._at_rest(last.t_ns, frame.t_ns, decision):
+            self._add_zero_motion(factors, k)
 
+        first_smart = factors.size()
         selected = self.tracks.select(frame, self.cfg["tracks.max_features"])
         uv = self.smart.pixels(frame.xy)
         self._gate_predicted(frame, uv, selected, predicted.pose())
         ended = self.tracks.observe_keyframe(k, frame, uv, selected)
-        rotations = self._camera_rotations(k, predicted.pose())
         remove = list(self._remove_next)
         grown: list[Track] = []
         for track in ended:
@@ -271,8 +279,7 @@ class Estimator:
                     remove.append(track.slot)
                     factors.add(self.smart.build(track))
                     grown.append(track)
-            elif (len(track) >= self.cfg["tracks.min_observations"]
-                  and parallax_deg(track, rotations) >= self.cfg["tracks.min_parallax_deg"]):
+            elif self._ready_to_join(track, k, predicted.pose()):
                 factors.add(self.smart.build(track))
                 grown.append(track)
 
@@ -284,24 +291,62 @@ class Estimator:
         solve_ms = (time.perf_counter() - solve_start) * 1e3
         self._next_index += 1
         self._remove_next = []
-        for track, slot in zip(grown, slots[1:]):
+        for track, slot in zip(grown, slots[first_smart:]):
             track.slot, track.in_graph, track.dirty = slot, True, False
         self.imu.consume_until(frame.t_ns)
         self.policy.accept(frame)
         self._gate_solved(grown)
-        output = self._finish(k, frame.t_ns, start, solve_ms, len(frame), reason)
+        output = self._finish(k, frame.t_ns, start, solve_ms, len(frame), decision.reason)
         if output is not None and self._diverged(output.estimate):
             return self._recover(frame, None, "divergence: " + self.reason, start)
         return output
 
-    def _camera_rotations(self, k: int, predicted: gtsam.Pose3) -> dict[int, np.ndarray]:
-        R_BC = self.smart.body_P_cam.rotation().matrix()
+    def _at_rest(self, t0_ns: int, t1_ns: int, decision: KeyframeDecision) -> bool:
+        """Rest over the keyframe interval: IMU window statistics at rest, the interval's own
+        means equal to the window's (so the start of a motion ends rest at once, where a
+        1 s window alone would lag), and the image features not moving."""
+        if not self.cfg["zupt.enabled"] or decision.parallax_px > self.cfg["zupt.max_flow_px"]:
+            return False
+        t, acc, gyro = self.imu.samples_since(t1_ns - self._rest_window_ns)
+        keep = t <= t1_ns
+        t, acc, gyro = t[keep], acc[keep], gyro[keep]
+        check = self.rest.check(t, acc, gyro)
+        if not check.at_rest:
+            return False
+        recent = t > t0_ns
+        if not np.any(recent):
+            return False
+        return (np.linalg.norm(acc[recent].mean(axis=0) - check.mean_acc) <= self.rest.acc_drift
+                and np.linalg.norm(gyro[recent].mean(axis=0) - check.mean_gyro)
+                <= self.rest.gyro_drift)
+
+    def _add_zero_motion(self, factors: gtsam.NonlinearFactorGraph, k: int) -> None:
+        cfg = self.cfg
+        factors.add(gtsam.PriorFactorVector(
+            V(k), np.zeros(3), gtsam.noiseModel.Isotropic.Sigma(3, cfg["zupt.velocity_sigma"])))
+        sigmas = np.r_[np.full(3, cfg["zupt.rotation_sigma"]), np.full(3, cfg["zupt.position_sigma"])]
+        factors.add(gtsam.BetweenFactorPose3(X(k - 1), X(k), gtsam.Pose3(),
+                                             gtsam.noiseModel.Diagonal.Sigmas(sigmas)))
+        self.stats.zero_velocity_updates += 1
+
+    def _ready_to_join(self, track: Track, k: int, predicted: gtsam.Pose3) -> bool:
+        """Enough observations, a valid triangulation with every observation inside the
+        gate (else the worst one is dropped), and enough parallax."""
+        if len(track) < self.cfg["tracks.min_observations"]:
+            return False
         estimate = self._backend.estimate
-        needed = {kf for t in self.tracks.tracks.values() if not t.in_graph for kf in t.keyframes}
-        rotations = {kf: estimate.atPose3(X(kf)).rotation().matrix() @ R_BC
-                     for kf in needed if kf != k and estimate.exists(X(kf))}
-        rotations[k] = predicted.rotation().matrix() @ R_BC
-        return rotations
+        values = gtsam.Values()
+        for kf in track.keyframes:
+            values.insert(X(kf), predicted if kf == k else estimate.atPose3(X(kf)))
+        rep = self.smart.reprojection(track, values)
+        if rep.point_W is None:
+            return False
+        worst = int(np.argmax(rep.whitened))
+        if rep.whitened[worst] > self.cfg["tracks.outlier_gate_sigma"]:
+            track.remove_observation(track.keyframes[worst])
+            self.stats.outliers_rejected += 1
+            return False
+        return rep.parallax_deg >= self.cfg["tracks.min_parallax_deg"]
 
     def _gate_predicted(self, frame: FeatureFrame, uv: np.ndarray, selected: np.ndarray,
                         pose: gtsam.Pose3) -> None:

@@ -30,7 +30,8 @@ class ImuBuffer:
     """Samples sorted by stamp; late samples are accepted while they are still ahead of
     the last cut (they have not been integrated yet), and dropped otherwise."""
 
-    def __init__(self) -> None:
+    def __init__(self, retain_ns: int = 0) -> None:
+        self.retain_ns = retain_ns  # history kept behind the last cut (rest detection)
         self._t: list[int] = []
         self._acc: list[np.ndarray] = []
         self._gyro: list[np.ndarray] = []
@@ -110,10 +111,11 @@ class ImuBuffer:
 
     def consume_until(self, t_ns: int) -> None:
         """Mark [.., t_ns] as integrated: later samples older than t_ns are refused, and
-        samples no longer needed for interpolation are released."""
+        samples older than ``retain_ns`` before the cut (and not needed to interpolate at
+        it) are released."""
         self._consumed_until = t_ns if self._consumed_until is None else max(
             self._consumed_until, t_ns)
-        keep = max(bisect.bisect_right(self._t, t_ns) - 1, 0)  # one sample before the cut
+        keep = max(bisect.bisect_right(self._t, t_ns - self.retain_ns) - 1, 0)
         if keep:
             del self._t[:keep], self._acc[:keep], self._gyro[:keep]
 
@@ -126,5 +128,5 @@ class ImuBuffer:
     def clear(self) -> None:
         """Forget every sample (a reset); the refusal counters are kept."""
         counters = self.counters
-        self.__init__()
+        self.__init__(self.retain_ns)
         self.counters = counters

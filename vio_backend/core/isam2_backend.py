@@ -19,6 +19,17 @@ class SolverError(RuntimeError):
     """A solve failed (GTSAM raised). The estimator recovers from this; it carries why."""
 
 
+def first_sentence(exc: BaseException) -> str:
+    """GTSAM's messages start with a newline and run to a paragraph; keep the first lines
+    up to the blank one, on one line (it names the offending key)."""
+    lines = []
+    for line in str(exc).strip().splitlines():
+        if not line.strip():
+            break
+        lines.append(line.strip())
+    return " ".join(lines) or type(exc).__name__
+
+
 def isam2_params(cfg: Config) -> gtsam.ISAM2Params:
     params = gtsam.ISAM2Params()
     params.setRelinearizeThreshold(cfg["isam2.relinearize_threshold"])
@@ -48,8 +59,7 @@ class Isam2Backend:
             result = self.isam.update(factors, values, update_params)
             self._estimate = self.isam.calculateEstimate()
         except (RuntimeError, ValueError) as exc:
-            raise SolverError(str(exc).splitlines()[0] if str(exc) else type(exc).__name__) \
-                from exc
+            raise SolverError(first_sentence(exc)) from exc
         return list(result.getNewFactorsIndices())
 
     @property

@@ -18,7 +18,7 @@ from .types import FeatureFrame
 class KeyframeDecision:
     is_keyframe: bool
     reason: str
-    parallax_px: float
+    parallax_px: float  # median displacement of the tracks shared with the last keyframe
     tracked_ratio: float
 
 
@@ -45,7 +45,8 @@ class KeyframePolicy:
         common = [(self._last_xy[int(t)], frame.xy[i]) for i, t in enumerate(frame.ids)
                   if int(t) in self._last_xy]
         ratio = len(common) / max(len(self._last_xy), 1)
-        parallax = (float(np.mean([np.linalg.norm(a - b) for a, b in common])) * self.focal
+        # median: a few wrong associations must not fake motion (or hide rest)
+        parallax = (float(np.median([np.linalg.norm(a - b) for a, b in common])) * self.focal
                     if common else 0.0)
         if dt < self.min_interval_ns:
             return KeyframeDecision(False, "too soon", parallax, ratio)

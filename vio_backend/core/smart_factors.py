@@ -41,6 +41,7 @@ class Reprojection:
     status: str  # "valid", "degenerate", "behind camera", "far point", "outlier"
     point_W: np.ndarray | None
     whitened: np.ndarray  # |r| / σ per observation, r = h(x) − z
+    parallax_deg: float = 0.0  # triangulation angle, see triangulation_angle_deg
 
 
 _STATUS = {
@@ -85,8 +86,9 @@ class SmartFactorBuilder:
             return Reprojection(status, None, np.zeros(0))
         point = np.asarray(result.get())
         R_WC, p_WC = self.camera_poses([values.atPose3(X(kf)) for kf in track.keyframes])
-        return Reprojection(status, point, self.whitened_errors(point, R_WC, p_WC,
-                                                                np.asarray(track.uv)))
+        return Reprojection(status, point,
+                            self.whitened_errors(point, R_WC, p_WC, np.asarray(track.uv)),
+                            triangulation_angle_deg(point, p_WC))
 
     def camera_poses(self, poses_WB: list[gtsam.Pose3]) -> tuple[np.ndarray, np.ndarray]:
         """Stacked camera rotations (M, 3, 3) and positions (M, 3) in the world."""
@@ -105,20 +107,15 @@ class SmartFactorBuilder:
         return np.where(depth > 1e-3, errors, np.inf)
 
 
-def parallax_deg(track: Track, rotations_WC: dict[int, np.ndarray]) -> float:
-    """Largest angle between the world-frame rays of the track's first and later views.
+def triangulation_angle_deg(point_W: np.ndarray, centers_W: np.ndarray) -> float:
+    """Largest angle at the point between the rays to any two camera centres.
 
-    Rays are rotated into the world with the current orientation estimates, so camera
-    rotation (which adds no triangulation baseline) does not count as parallax.
+    This is the parallax that makes triangulation well conditioned. It is computed from
+    the triangulated point, after the outlier gate, so a single wrong observation (which
+    would make the raw bearing rays disagree by a lot) cannot pass for parallax, and
+    camera rotation (which adds no baseline) never counts.
     """
-    rays = []
-    for kf, xy in zip(track.keyframes, track.xy):
-        R = rotations_WC.get(kf)
-        if R is None:
-            continue
-        ray = R @ np.array([xy[0], xy[1], 1.0])
-        rays.append(ray / np.linalg.norm(ray))
-    if len(rays) < 2:
-        return 0.0
-    cosines = np.clip(np.asarray(rays[1:]) @ rays[0], -1.0, 1.0)
+    rays = np.asarray(centers_W, dtype=float) - point_W
+    rays /= np.linalg.norm(rays, axis=1, keepdims=True)
+    cosines = np.clip(rays @ rays.T, -1.0, 1.0)
     return float(np.degrees(np.arccos(cosines.min())))
