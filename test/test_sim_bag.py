@@ -1,0 +1,120 @@
+"""The simulate command end to end: a small synthetic bag read back through bag.py, a short
+EuRoC segment (shared data), and one-line failures."""
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from shared_data import euroc_sequence
+from vio_backend.core.config import Config
+from vio_backend.io import euroc
+from vio_backend.io import messages as m
+from vio_backend.io.bag import bag_summary, read_messages
+from vio_backend.sim import command
+from vio_backend.sim.bag_maker import TOPICS
+
+UNUSABLE = command.EXIT_UNUSABLE
+
+
+def simulate(argv: list[str]) -> int:
+    parser = argparse.ArgumentParser()
+    command.add_arguments(parser)
+    return command.run(parser.parse_args(argv))
+
+
+def test_synthetic_bag_round_trip(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    out = tmp_path / "synthetic"
+    assert simulate([str(out), "--synthetic", "--duration", "5", "--seed", "3",
+                     "--features-per-frame", "50", "--outlier-fraction", "0.1"]) == 0
+    summary_line = capsys.readouterr().out.strip()
+    assert summary_line.startswith(f"wrote {out}: 5.0 s, 1001 IMU, 101 feature frames")
+    assert "\n" not in summary_line
+
+    summary = bag_summary(out)
+    assert {name: t.msgtype for name, t in summary.topics.items()} == TOPICS
+    counts = {name: t.count for name, t in summary.topics.items()}
+    assert counts == {"/imu0": 1001, "/cam0/features": 101, "/cam0/camera_info": 101,
+                      "/tf_static": 1, "/groundtruth": 1001}
+
+    messages = list(read_messages(out, TOPICS))
+    assert [x.t_ns for x in messages] == sorted(x.t_ns for x in messages)
+    assert messages[0].topic == "/tf_static"
+    (tf,) = m.transforms_from_msg(messages[0].msg)
+    assert (tf.parent, tf.child) == ("imu0", "cam0")
+    np.testing.assert_allclose(tf.T_parent_child, Config().T_BC, atol=1e-6)
+
+    imu = [m.imu_from_msg(x.msg) for x in messages if x.topic == "/imu0"]
+    assert all(x.msg.header.frame_id == "imu0" for x in messages if x.topic == "/imu0")
+    assert 9.6 < imu[0].acc[0] < 10.0  # body x up, at rest
+    frames = [m.features_from_msg(x.msg) for x in messages if x.topic == "/cam0/features"]
+    assert all(p.dropped == 0 and len(p.frame) == 50 for p in frames)
+    assert all(x.msg.header.frame_id == "cam0" for x in messages if x.topic == "/cam0/features")
+    camera = m.camera_from_info(next(x.msg for x in messages if x.topic == "/cam0/camera_info"))
+    np.testing.assert_allclose(camera.undistort(frames[10].uv), frames[10].frame.xy, atol=1e-6)
+    poses = [m.posestamped_to_pose(x.msg) for x in messages if x.topic == "/groundtruth"]
+    assert poses[0].frame_id == "world" and poses[0].t_ns == imu[0].t_ns
+
+
+def test_same_seed_same_bag(tmp_path: Path) -> None:
+    for name in ("a", "b"):
+        assert simulate([str(tmp_path / name), "--synthetic", "--duration", "2",
+                         "--no-imu-noise"]) == 0
+    def content(name: str) -> list[tuple]:
+        out = []
+        for x in read_messages(tmp_path / name, ["/cam0/features", "/imu0"]):
+            if x.topic == "/imu0":
+                out.append((x.t_ns, x.msg.linear_acceleration.x))
+            else:
+                out.append((x.t_ns, x.msg.points[0].x, x.msg.channels[0].values[0]))
+        return out
+
+    read = [content("a"), content("b")]
+    assert read[0] == read[1]
+
+
+def test_euroc_segment(tmp_path: Path) -> None:
+    folder = euroc_sequence("MH_01_easy")
+    out = tmp_path / "mh01"
+    assert simulate([str(out), "--euroc", str(folder), "--start-offset", "24",
+                     "--duration", "4", "--seed", "1"]) == 0
+    t_imu, gyro, _ = euroc.read_imu(folder)
+    gt = euroc.read_groundtruth(folder)
+    start = gt.t_ns[0] + 24 * 10**9
+    imu = [m.imu_from_msg(x.msg) for x in read_messages(out, ["/imu0"])]
+    assert start <= imu[0].t_ns < start + 10_000_000
+    assert 3.99 < (imu[-1].t_ns - imu[0].t_ns) / 1e9 <= 4.0
+    k = int(np.searchsorted(t_imu, imu[0].t_ns))
+    np.testing.assert_array_equal(imu[0].gyro, gyro[k])  # the real IMU, untouched
+    stamps = euroc.read_camera_stamps(folder)
+    frames = [m.features_from_msg(x.msg).frame for x in read_messages(out, ["/cam0/features"])]
+    assert all(f.t_ns in set(stamps.tolist()) for f in frames) and len(frames) == 80
+    assert all(len(f) == 120 for f in frames)
+
+
+@pytest.mark.parametrize("argv, reason", [
+    (["--euroc", "does-not-exist"], "does-not-exist: no such directory"),
+    (["--synthetic", "--duration", "-1"], "--duration must be > 0"),
+    (["--synthetic", "--outlier-fraction", "2"], "outlier_fraction must be in [0, 1)"),
+    (["--synthetic", "--config", "missing.yaml"], "cannot read missing.yaml"),
+])
+def test_bad_input(tmp_path: Path, capsys: pytest.CaptureFixture, argv: list[str],
+                   reason: str) -> None:
+    assert simulate([str(tmp_path / "out")] + argv) == UNUSABLE
+    err = capsys.readouterr().err.strip()
+    assert reason in err and "\n" not in err
+    assert not (tmp_path / "out").exists()
+
+
+def test_existing_output(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    out = tmp_path / "bag"
+    out.mkdir()
+    assert simulate([str(out), "--synthetic", "--duration", "1"]) == UNUSABLE
+    assert "exists; pass --overwrite" in capsys.readouterr().err
+    assert simulate([str(out), "--synthetic", "--duration", "1", "--overwrite"]) == UNUSABLE
+    assert "is not a bag" in capsys.readouterr().err
+    out.rmdir()
+    assert simulate([str(out), "--synthetic", "--duration", "1"]) == 0
+    assert simulate([str(out), "--synthetic", "--duration", "1", "--overwrite"]) == 0

@@ -1,0 +1,168 @@
+"""Compose EuRoC-style recordings (DESIGN §4) and write them as bags.
+
+Two sources: an EuRoC ASL folder (real IMU and ground truth, synthesized feature tracks on
+a landmark hall around the flown trajectory) or a synthetic trajectory (everything
+synthesized, exactly consistent). Both become a :class:`Recording`, which
+:func:`write_recording` turns into a rosbag2 with
+
+- ``/imu0`` sensor_msgs/Imu (frame ``imu0``), ``/cam0/features`` sensor_msgs/PointCloud and
+  ``/cam0/camera_info`` (frame ``cam0``) at every image,
+- ``/tf_static`` (imu0 -> cam0 = T_BC) once at the start, latched,
+- ``/groundtruth`` geometry_msgs/PoseStamped (body pose in ``world``) at the GT rate.
+
+Randomness comes from one seed, split into independent streams for the landmarks, the
+tracks and the IMU noise, so changing one option does not reshuffle the others.
+"""
+from __future__ import annotations
+
+import heapq
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Iterator
+
+import numpy as np
+
+from ..core.camera import CameraModel
+from ..core.geometry import rot_to_quat
+from ..core.types import ImuSample
+from ..io import euroc
+from ..io import messages as msgs
+from ..io.bag import BagWriter
+from ..io.groundtruth import Trajectory
+from .features import SyntheticFrame, TrackParams, synthesize_tracks
+from .imu import DEFAULT_ACC_BIAS, DEFAULT_GYRO_BIAS, ImuNoise, synthesize_imu
+from .landmarks import room_landmarks, surrounding_landmarks
+from .trajectory import NS_PER_S, MotionSpec, SyntheticTrajectory, regular_stamps
+
+CAMERA_RATE_HZ = 20.0
+TOPICS = {
+    "/imu0": "sensor_msgs/msg/Imu",
+    "/cam0/features": "sensor_msgs/msg/PointCloud",
+    "/cam0/camera_info": "sensor_msgs/msg/CameraInfo",
+    "/tf_static": "tf2_msgs/msg/TFMessage",
+    "/groundtruth": "geometry_msgs/msg/PoseStamped",
+}
+
+
+@dataclass(frozen=True)
+class Recording:
+    """Everything a bag will hold: IMU samples, ground truth, the feature frames, and the
+    landmark map behind them (kept for tests and diagnostics, not written)."""
+
+    imu_t_ns: np.ndarray
+    imu_gyro: np.ndarray
+    imu_acc: np.ndarray
+    groundtruth: Trajectory
+    frames: list[SyntheticFrame]
+    landmarks: np.ndarray
+
+    @property
+    def duration_s(self) -> float:
+        return float(self.imu_t_ns[-1] - self.imu_t_ns[0]) / NS_PER_S
+
+
+def _streams(seed: int) -> tuple[np.random.Generator, np.random.Generator, np.random.Generator]:
+    landmarks, tracks, imu = np.random.SeedSequence(seed).spawn(3)
+    return (np.random.default_rng(landmarks), np.random.default_rng(tracks),
+            np.random.default_rng(imu))
+
+
+def euroc_recording(folder: str | Path, cfg: Any, params: TrackParams, seed: int,
+                    start_offset_s: float = 0.0, duration_s: float | None = None,
+                    landmark_density_per_m2: float = 6.0) -> Recording:
+    """Real IMU and ground truth of an EuRoC sequence, with synthesized tracks.
+
+    The segment starts ``start_offset_s`` after the first ground-truth pose and lasts
+    ``duration_s`` (default: to the end), cut to the span where both IMU and ground truth
+    exist. Image stamps come from cam0/data.csv, or a 20 Hz grid without it.
+    """
+    t_imu, gyro, acc = euroc.read_imu(folder)
+    gt = euroc.read_groundtruth(folder)
+    lo, hi = max(t_imu[0], gt.t_ns[0]), min(t_imu[-1], gt.t_ns[-1])
+    if lo >= hi:
+        raise ValueError(f"{folder}: IMU and ground truth do not overlap in time")
+    start = max(int(gt.t_ns[0]) + round(start_offset_s * NS_PER_S), int(lo))
+    end = int(hi) if duration_s is None else min(start + round(duration_s * NS_PER_S), int(hi))
+    if end - start < NS_PER_S:
+        raise ValueError(f"{folder}: less than 1 s of IMU and ground truth after the start "
+                         f"offset ({(hi - lo) / NS_PER_S:.1f} s overlap in all)")
+    keep = (t_imu >= start) & (t_imu <= end)
+    segment = gt.between(start, end)
+    stamps = euroc.read_camera_stamps(folder)
+    if stamps is None:
+        stamps = regular_stamps(start, end, CAMERA_RATE_HZ)
+    stamps = stamps[(stamps >= segment.t_ns[0]) & (stamps <= segment.t_ns[-1])]
+    poses = segment.interpolate(stamps)
+
+    rng_landmarks, rng_tracks, _ = _streams(seed)
+    landmarks = surrounding_landmarks(segment.positions, rng_landmarks,
+                                      density_per_m2=landmark_density_per_m2)
+    frames = list(synthesize_tracks(landmarks, stamps, poses.rotations(), poses.positions,
+                                    CameraModel.from_config(cfg), cfg.T_BC, params, rng_tracks))
+    return Recording(t_imu[keep], gyro[keep], acc[keep], segment, frames, landmarks)
+
+
+def synthetic_recording(cfg: Any, params: TrackParams, seed: int, duration_s: float = 60.0,
+                        spec: MotionSpec = MotionSpec(), imu_noise: bool = True,
+                        gyro_bias: tuple[float, float, float] = DEFAULT_GYRO_BIAS,
+                        acc_bias: tuple[float, float, float] = DEFAULT_ACC_BIAS,
+                        landmark_density_per_m2: float = 8.0) -> Recording:
+    """A fully synthetic recording in a 10 m x 10 m x 4 m room. The ground truth (at the
+    IMU rate) also carries the true velocity and biases."""
+    if duration_s <= 0:
+        raise ValueError(f"duration must be > 0 s, got {duration_s}")
+    trajectory = SyntheticTrajectory(spec)
+    t0 = trajectory.t0_ns
+    t_end = t0 + round(duration_s * NS_PER_S)
+    rng_landmarks, rng_tracks, rng_imu = _streams(seed)
+    noise = ImuNoise.from_config(cfg) if imu_noise else ImuNoise.none()
+    imu = synthesize_imu(trajectory, regular_stamps(t0, t_end, cfg["imu.rate_hz"]), noise,
+                         rng_imu, gyro_bias, acc_bias, cfg["imu.gravity"])
+    truth = trajectory.at(imu.t_ns)
+    quats = np.array([rot_to_quat(R) for R in truth.R_WB])
+    gt = Trajectory(imu.t_ns, truth.p_W, quats, truth.v_W, imu.bias_gyro, imu.bias_acc)
+
+    stamps = regular_stamps(t0, t_end, CAMERA_RATE_HZ)
+    at_images = trajectory.at(stamps)
+    landmarks = room_landmarks(rng_landmarks, density_per_m2=landmark_density_per_m2)
+    frames = list(synthesize_tracks(landmarks, stamps, at_images.R_WB, at_images.p_W,
+                                    CameraModel.from_config(cfg), cfg.T_BC, params, rng_tracks))
+    return Recording(imu.t_ns, imu.gyro, imu.acc, gt, frames, landmarks)
+
+
+def _messages(recording: Recording, types: msgs.MessageTypes,
+              camera: CameraModel) -> Iterator[tuple[int, int, str, Any]]:
+    """(log time, tie rank, topic, message) of every timed topic, merged in time order."""
+
+    def imu() -> Iterator[tuple[int, int, str, Any]]:
+        for t, g, a in zip(recording.imu_t_ns, recording.imu_gyro, recording.imu_acc):
+            yield int(t), 0, "/imu0", msgs.imu_to_msg(types, ImuSample(int(t), acc=a, gyro=g))
+
+    def images() -> Iterator[tuple[int, int, str, Any]]:
+        for frame in recording.frames:
+            yield frame.t_ns, 1, "/cam0/camera_info", msgs.camera_info_msg(types, camera,
+                                                                          frame.t_ns)
+            yield frame.t_ns, 2, "/cam0/features", msgs.features_to_msg(
+                types, frame.to_feature_frame(), uv=frame.uv, velocities=frame.velocity)
+
+    def groundtruth() -> Iterator[tuple[int, int, str, Any]]:
+        gt = recording.groundtruth
+        for t, p, q in zip(gt.t_ns, gt.positions, gt.quats_xyzw):
+            yield int(t), 3, "/groundtruth", msgs.pose_stamped_msg(types, int(t), p, q)
+
+    return heapq.merge(imu(), images(), groundtruth(), key=lambda item: item[:2])
+
+
+def write_recording(out: str | Path, recording: Recording, cfg: Any,
+                    storage: str = "mcap") -> dict[str, int]:
+    """Write the bag; returns the message count per topic."""
+    camera = CameraModel.from_config(cfg)
+    with BagWriter(out, storage=storage) as bag:
+        for topic, msgtype in TOPICS.items():
+            bag.add_topic(topic, msgtype, latched=topic == "/tf_static")
+        first = int(min(recording.imu_t_ns[0], recording.groundtruth.t_ns[0],
+                        recording.frames[0].t_ns if recording.frames else recording.imu_t_ns[0]))
+        bag.write("/tf_static", first, msgs.tf_static_msg(bag.types, cfg.T_BC, first))
+        for t, _, topic, message in _messages(recording, bag.types, camera):
+            bag.write(topic, t, message)
+        return dict(bag.counts)

@@ -1,0 +1,126 @@
+"""The ``vio-backend simulate`` subcommand: write an EuRoC-style bag (DESIGN §4, §5).
+
+``add_arguments`` fills an argparse (sub)parser and ``run`` executes it, so the package's
+command line only has to wire them in. Bad input ends with exit code 2 (the command line's
+"nothing could be done") and a one-line reason on stderr; a half-written bag is removed.
+"""
+from __future__ import annotations
+
+import argparse
+import shutil
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from ..core.config import ConfigError, load_config
+from ..io.bag import BagError
+from .bag_maker import Recording, euroc_recording, synthetic_recording, write_recording
+from .features import TrackParams
+from .imu import DEFAULT_ACC_BIAS, DEFAULT_GYRO_BIAS
+from .trajectory import MotionSpec
+
+PROG = "vio-backend simulate"
+EXIT_UNUSABLE = 2
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Add the simulate options to ``parser``."""
+    parser.add_argument("out", metavar="OUT", type=Path, help="bag directory to create")
+    source = parser.add_mutually_exclusive_group(required=True)
+    source.add_argument("--euroc", metavar="FOLDER", type=Path,
+                        help="EuRoC ASL sequence folder: real IMU and ground truth, "
+                             "synthesized feature tracks")
+    source.add_argument("--synthetic", action="store_true",
+                        help="fully synthetic room-scale trajectory")
+    parser.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    parser.add_argument("--duration", type=float, metavar="S",
+                        help="length [s] (default: synthetic 60, EuRoC to the end)")
+    parser.add_argument("--start-offset", type=float, default=0.0, metavar="S",
+                        help="EuRoC: start this long after the first ground-truth pose [s]")
+    parser.add_argument("--features-per-frame", type=int, default=120, metavar="N",
+                        help="tracks per image (default 120)")
+    parser.add_argument("--outlier-fraction", type=float, default=0.0, metavar="F",
+                        help="fraction of measurements replaced by a random pixel (default 0)")
+    parser.add_argument("--track-lifetime", type=float, default=30.0, metavar="FRAMES",
+                        help="mean track lifetime in images before random loss (default 30)")
+    parser.add_argument("--pixel-noise", type=float, default=1.0, metavar="PX",
+                        help="measurement noise sigma [px] (default 1)")
+    parser.add_argument("--imu-noise", action=argparse.BooleanOptionalAction, default=True,
+                        help="synthetic: IMU white noise and bias random walk (default on)")
+    parser.add_argument("--gyro-bias", type=float, nargs=3, default=DEFAULT_GYRO_BIAS,
+                        metavar=("X", "Y", "Z"), help="synthetic: initial gyro bias [rad/s]")
+    parser.add_argument("--acc-bias", type=float, nargs=3, default=DEFAULT_ACC_BIAS,
+                        metavar=("X", "Y", "Z"), help="synthetic: initial accelerometer bias "
+                                                      "[m/s^2]")
+    parser.add_argument("--static-start", type=float, default=MotionSpec().static_s,
+                        metavar="S", help="synthetic: rest at the start [s] (default 3)")
+    parser.add_argument("--rest", type=float, nargs=2, metavar=("START", "DURATION"),
+                        help="synthetic: also rest for DURATION s from START s")
+    parser.add_argument("--config", type=Path, metavar="FILE",
+                        help="parameter file with the calibration (default: config/euroc.yaml)")
+    parser.add_argument("--storage", choices=("mcap", "sqlite3"), default="mcap",
+                        help="rosbag2 storage (default mcap)")
+    parser.add_argument("--overwrite", action="store_true",
+                        help="replace OUT if it is an existing bag")
+
+
+def _record(args: argparse.Namespace, cfg: object, params: TrackParams) -> Recording:
+    if args.euroc is not None:
+        return euroc_recording(args.euroc, cfg, params, args.seed, args.start_offset,
+                               args.duration)
+    spec = MotionSpec(static_s=args.static_start,
+                      rest=None if args.rest is None else (args.rest[0], args.rest[1]))
+    return synthetic_recording(cfg, params, args.seed,
+                               60.0 if args.duration is None else args.duration, spec,
+                               args.imu_noise, tuple(args.gyro_bias), tuple(args.acc_bias))
+
+
+def _prepare_output(out: Path, overwrite: bool) -> None:
+    if not out.exists():
+        return
+    if not overwrite:
+        raise ValueError(f"{out} exists; pass --overwrite to replace it")
+    if not (out / "metadata.yaml").is_file():
+        raise ValueError(f"{out} exists and is not a bag; not replacing it")
+    shutil.rmtree(out)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Write the bag; print a one-line summary. Returns the exit code."""
+    try:
+        cfg = load_config(args.config)
+        params = TrackParams(args.features_per_frame, args.track_lifetime, args.pixel_noise,
+                             args.outlier_fraction)
+        if args.duration is not None and args.duration <= 0:
+            raise ValueError(f"--duration must be > 0, got {args.duration}")
+        _prepare_output(args.out, args.overwrite)
+        recording = _record(args, cfg, params)
+    except (ValueError, ConfigError, BagError) as exc:
+        print(f"{PROG}: error: {exc}", file=sys.stderr)
+        return EXIT_UNUSABLE
+    try:
+        counts = write_recording(args.out, recording, cfg, args.storage)
+    except (BagError, OSError) as exc:
+        shutil.rmtree(args.out, ignore_errors=True)
+        print(f"{PROG}: error: {exc}", file=sys.stderr)
+        return EXIT_UNUSABLE
+    tracks = np.array([len(f) for f in recording.frames])
+    outliers = sum(int(f.outlier.sum()) for f in recording.frames)
+    size_mb = sum(p.stat().st_size for p in args.out.rglob("*") if p.is_file()) / 1e6
+    print(f"wrote {args.out}: {recording.duration_s:.1f} s, {counts['/imu0']} IMU, "
+          f"{counts['/cam0/features']} feature frames ({tracks.mean() if len(tracks) else 0:.1f}"
+          f" tracks/frame, {outliers / max(int(tracks.sum()), 1):.1%} outliers), "
+          f"{counts['/groundtruth']} ground-truth poses, {size_mb:.1f} MB")
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Stand-alone entry point (``python -m vio_backend.sim.command``)."""
+    parser = argparse.ArgumentParser(prog=PROG, description=__doc__.splitlines()[0])
+    add_arguments(parser)
+    return run(parser.parse_args(argv))
+
+
+if __name__ == "__main__":
+    sys.exit(main())
