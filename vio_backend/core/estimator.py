@@ -43,6 +43,13 @@ PREDICTION_GATE_FACTOR = 3.0
 RECOVERY_KEYFRAMES = 5
 # Without any smart factor in the graph for this long, the estimate is IMU-only: LOST.
 LOST_AFTER_NS = 1_000_000_000
+# Restart priors: the last good marginal's sigmas times RECOVERY_INFLATION, bounded to
+# these ranges (rotation [rad], position [m]; velocity [m/s]), and wider bias priors.
+RECOVERY_INFLATION = 3.0
+RECOVERY_POSE_SIGMAS = (np.r_[np.full(3, 1e-3), np.full(3, 1e-2)],
+                        np.r_[np.full(3, 0.2), np.full(3, 5.0)])
+RECOVERY_VELOCITY_SIGMAS = (np.full(3, 0.01), np.full(3, 2.0))
+RECOVERY_BIAS_INFLATION = 2.0
 
 
 @dataclass
@@ -246,7 +253,9 @@ class Estimator:
                       decision: KeyframeDecision) -> KeyframeOutput | None:
         start = time.perf_counter()
         last = self._last
-        assert last is not None and self._backend is not None
+        assert last is not None
+        if self._backend is None:  # a recovery that could not rebuild the graph: retry
+            return self._recover(frame, self.stats.last_error or "no graph", start)
         k = self._next_index
         ts, acc, gyro = self.imu.window(last.t_ns, frame.t_ns)
         pim = preintegrate(self.pim_params, last.bias, ts, acc, gyro)
@@ -287,7 +296,7 @@ class Estimator:
         try:
             slots = self._backend.update(factors, values, self._stamps(k, frame.t_ns), remove)
         except SolverError as exc:
-            return self._recover(frame, pim, str(exc), start)
+            return self._recover(frame, str(exc), start)
         solve_ms = (time.perf_counter() - solve_start) * 1e3
         self._next_index += 1
         self._remove_next = []
@@ -298,7 +307,7 @@ class Estimator:
         self._gate_solved(grown)
         output = self._finish(k, frame.t_ns, start, solve_ms, len(frame), decision.reason)
         if output is not None and self._diverged(output.estimate):
-            return self._recover(frame, None, "divergence: " + self.reason, start)
+            return self._recover(frame, "divergence: " + self.reason, start)
         return output
 
     def _at_rest(self, t0_ns: int, t1_ns: int, decision: KeyframeDecision) -> bool:
@@ -459,39 +468,55 @@ class Estimator:
                 return True
         return False
 
-    def _recover(self, frame: FeatureFrame, pim: gtsam.PreintegratedCombinedMeasurements | None,
-                 why: str, start: float) -> KeyframeOutput | None:
-        """Rebuild the graph at ``frame`` from the last good state, propagated by the IMU."""
+    def _recover(self, frame: FeatureFrame, why: str, start: float) -> KeyframeOutput | None:
+        """Rebuild the graph at ``frame`` from the last good state, propagated by the IMU.
+
+        The new graph starts with priors at that state, their covariance the good state's
+        marginal inflated (and bounded, so repeated failures cannot compound). Tracks start
+        afresh: their old observations refer to keyframes of the old graph. If even the
+        rebuilt graph cannot be solved, the propagated state is kept and the next keyframe
+        tries again, so the estimate is never dropped.
+        """
         if why.startswith("divergence"):
             self.stats.divergences += 1
-            good = self._previous
+            good = self._previous or self._last
         else:
             self.stats.solver_failures += 1
             good = self._last
-        self.stats.last_error = why
-        self.state = TrackingState.RECOVERING
-        self.reason = f"recovering from {why}"
         assert good is not None
-        ts, acc, gyro = self.imu.window(good.t_ns, frame.t_ns) if good.t_ns < frame.t_ns else (
-            None, None, None)
+        self.stats.last_error = why
+        reason = f"recovering from {why}"
         pose, velocity = good.pose, good.velocity
-        if ts is not None:
+        if good.t_ns < frame.t_ns:
+            ts, acc, gyro = self.imu.window(good.t_ns, frame.t_ns)
             pim = preintegrate(self.pim_params, good.bias, ts, acc, gyro)
             nav = pim.predict(gtsam.NavState(good.pose, good.velocity), good.bias)
-            pose, velocity = nav.pose(), nav.velocity()
-        inflate = 10.0
-        state = _Last(frame.t_ns, pose, np.asarray(velocity), good.bias,
-                      inflate * good.pose_cov + 1e-6 * np.eye(6),
-                      inflate * good.vel_cov + 1e-4 * np.eye(3))
-        bias_sigmas = 2.0 * np.r_[np.full(3, self.cfg["init.acc_bias_sigma"]),
-                                  np.full(3, self.cfg["init.gyro_bias_sigma"])]
-        self._backend = self._backend_factory(self.cfg)
+            pose, velocity = nav.pose(), np.asarray(nav.velocity())
+        state = _Last(frame.t_ns, pose, velocity, good.bias,
+                      _bounded(good.pose_cov, RECOVERY_POSE_SIGMAS),
+                      _bounded(good.vel_cov, RECOVERY_VELOCITY_SIGMAS), good.index)
+        bias_sigmas = RECOVERY_BIAS_INFLATION * np.r_[
+            np.full(3, self.cfg["init.acc_bias_sigma"]), np.full(3, self.cfg["init.gyro_bias_sigma"])]
         self.tracks.clear()
         self.policy.reset()
         self._remove_next = []
         self._recovered_at = self._next_index
-        reason = self.reason
-        output = self._start_graph(state, bias_sigmas, frame, start, reason)
+        try:
+            self._backend = self._backend_factory(self.cfg)
+            output = self._start_graph(state, bias_sigmas, frame, start, reason)
+        except SolverError as exc:
+            self._backend = None
+            self._last = state
+            self.stats.last_error = f"{why}; rebuilding failed too: {exc}"
+            output = None
         self.state, self.reason = TrackingState.RECOVERING, reason
         self.imu.consume_until(frame.t_ns)
         return output
+
+
+def _bounded(cov: np.ndarray, sigmas: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
+    """A covariance inflated for a restart, with its sigmas kept inside [low, high]."""
+    low, high = sigmas
+    std = np.sqrt(np.clip(np.diag(cov), 0.0, None)) if np.all(np.isfinite(cov)) else high
+    std = np.clip(RECOVERY_INFLATION * std, low, high)
+    return np.diag(std**2)

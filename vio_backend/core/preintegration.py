@@ -38,6 +38,12 @@ def integrate(pim: gtsam.PreintegratedCombinedMeasurements, t_ns: np.ndarray,
     dts = np.diff(t_ns) * 1e-9
     acc_mid = 0.5 * (acc[1:] + acc[:-1])
     gyro_mid = 0.5 * (gyro[1:] + gyro[:-1])
+    # GTSAM applies each interval's acceleration in the body frame at the interval's
+    # start; the mean specific force is measured half a rotation step later. Rotating it
+    # back by Exp(ω·dt/2) (to first order: a + (ω×a)·dt/2) removes the first-order error.
+    bias = pim.biasHat()
+    acc_mid = acc_mid + 0.5 * dts[:, None] * np.cross(gyro_mid - bias.gyroscope(),
+                                                      acc_mid - bias.accelerometer())
     for dt, a, w in zip(dts, acc_mid, gyro_mid):
         pim.integrateMeasurement(a, w, float(dt))  # accelerometer first in the 4.3 wheel
 
