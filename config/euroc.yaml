@@ -68,6 +68,7 @@ vio_backend:
       min_interval_s: 0.1
       max_interval_s: 0.3
       min_parallax_px: 8.0
+      min_features: 10
       min_tracked_ratio: 0.6
     tracks:
       max_features: 80
@@ -77,9 +78,10 @@ vio_backend:
       outlier_gate_sigma: 4.0
       landmark_distance_threshold_m: 40.0
       dynamic_outlier_rejection_px: 10.0
+      linearization: HESSIAN
       rank_tolerance: 1.0
     isam2:
-      relinearize_threshold: 0.05
+      relinearize_threshold: 0.02
       relinearize_skip: 1
       factorization: CHOLESKY
       find_unused_factor_slots: true

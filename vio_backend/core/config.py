@@ -119,6 +119,9 @@ PARAMETERS: tuple[ParamSpec, ...] = (
     _p("keyframe.max_interval_s", 0.3, "A keyframe at least this often [s].", min=0.01, max=10.0),
     _p("keyframe.min_parallax_px", 8.0, "Median feature displacement since the last keyframe that "
        "triggers a keyframe [px].", min=0.0),
+    _p("keyframe.min_features", 10, "An image with fewer features is not made a keyframe "
+       "unless the rig rests: the IMU bridges the gap in one factor (a long chain of "
+       "IMU-only keyframes makes the system ill-conditioned).", min=0, max=10000),
     _p("keyframe.min_tracked_ratio", 0.6, "A keyframe is taken when fewer than this fraction of "
        "the last keyframe's tracks are still seen.", min=0.0, max=1.0),
     # --- Feature tracks and smart factors ---
@@ -136,10 +139,13 @@ PARAMETERS: tuple[ParamSpec, ...] = (
        "treated as degenerate [m].", min=0.1),
     _p("tracks.dynamic_outlier_rejection_px", 10.0, "A track whose worst reprojection error after "
        "triangulation exceeds this is treated as degenerate [px].", min=0.0),
+    _p("tracks.linearization", "HESSIAN", "How smart factors linearize: HESSIAN (fastest, "
+       "needs CHOLESKY) or JACOBIAN_Q / JACOBIAN_SVD (Jacobian factors, usable with QR).",
+       choices=("HESSIAN", "JACOBIAN_Q", "JACOBIAN_SVD")),
     _p("tracks.rank_tolerance", 1.0, "Triangulation rank tolerance (pixel units, since the "
        "factors use the pixel calibration).", min=0.0),
     # --- iSAM2 ---
-    _p("isam2.relinearize_threshold", 0.05, "Relinearize a variable when its update exceeds this.",
+    _p("isam2.relinearize_threshold", 0.02, "Relinearize a variable when its update exceeds this.",
        min=0.0),
     _p("isam2.relinearize_skip", 1, "Check relinearization every this many updates.", min=1,
        max=1000),

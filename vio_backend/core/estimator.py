@@ -46,9 +46,11 @@ LOST_AFTER_NS = 1_000_000_000
 # Restart priors: the last good marginal's sigmas times RECOVERY_INFLATION, bounded to
 # these ranges (rotation [rad], position [m]; velocity [m/s]), and wider bias priors.
 RECOVERY_INFLATION = 3.0
+# The upper bounds keep the restarted system well conditioned next to the tight bias
+# random walk: absolute position and yaw are unobservable anyway.
 RECOVERY_POSE_SIGMAS = (np.r_[np.full(3, 1e-3), np.full(3, 1e-2)],
-                        np.r_[np.full(3, 0.2), np.full(3, 5.0)])
-RECOVERY_VELOCITY_SIGMAS = (np.full(3, 0.01), np.full(3, 2.0))
+                        np.r_[np.full(3, 0.2), np.full(3, 1.0)])
+RECOVERY_VELOCITY_SIGMAS = (np.full(3, 0.01), np.full(3, 1.0))
 RECOVERY_BIAS_INFLATION = 2.0
 
 
@@ -59,6 +61,7 @@ class EstimatorStats:
     keyframes: int = 0
     frames: int = 0
     frames_waiting_for_imu: int = 0
+    frames_without_features: int = 0
     solver_failures: int = 0
     divergences: int = 0
     resets: int = 0
@@ -186,6 +189,10 @@ class Estimator:
         decision = self.policy.decide(frame)
         if not decision.is_keyframe:
             return None
+        if len(frame) < self.cfg["keyframe.min_features"] and not self._at_rest(
+                self._last.t_ns, frame.t_ns, decision):
+            self.stats.frames_without_features += 1
+            return None  # bridged by the IMU: the next keyframe's factor spans the gap
         return self._add_keyframe(frame, decision)
 
     def _try_initialize(self, frame: FeatureFrame) -> KeyframeOutput | None:

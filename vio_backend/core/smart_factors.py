@@ -25,7 +25,7 @@ def make_params(cfg: Config) -> gtsam.SmartProjectionParams:
     became 1.0); ``test_smart_factors`` pins the effect of the values set here.
     """
     params = gtsam.SmartProjectionParams()
-    params.setLinearizationMode(gtsam.LinearizationMode.HESSIAN)
+    params.setLinearizationMode(getattr(gtsam.LinearizationMode, cfg["tracks.linearization"]))
     params.setDegeneracyMode(gtsam.DegeneracyMode.ZERO_ON_DEGENERACY)
     params.setRankTolerance(cfg["tracks.rank_tolerance"])
     params.setLandmarkDistanceThreshold(cfg["tracks.landmark_distance_threshold_m"])
