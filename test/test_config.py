@@ -52,3 +52,11 @@ def test_missing_node_block_is_reported(tmp_path):
     path.write_text("other_node:\n  ros__parameters:\n    backend: isam2\n")
     with pytest.raises(ConfigError, match="no 'vio_backend: ros__parameters:' block"):
         load_config(path)
+
+
+def test_readme_documents_every_parameter():
+    from pathlib import Path
+
+    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    missing = [p.name for p in PARAMETERS if f"`{p.name}`" not in readme]
+    assert missing == []
