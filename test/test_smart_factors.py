@@ -136,3 +136,35 @@ def test_isam2_replaces_factors_by_slot(reuse):
     slots = backend.update(graph, gtsam.Values(), {}, [])
     assert slots == ([1] if reuse else [3])
     assert backend.num_factors() == (3 if reuse else 4)
+
+
+def test_degenerate_track_in_the_graph_does_not_make_the_system_indeterminate():
+    """A track seen from one camera centre (no baseline) is degenerate; with
+    ZERO_ON_DEGENERACY it contributes nothing and the poses held by priors still solve."""
+    builder = SmartFactorBuilder(CFG)
+    t_BC = CFG.T_BC[:3, 3]
+    poses = [gtsam.Pose3(gtsam.Rot3.Rz(0.05 * i), -gtsam.Rot3.Rz(0.05 * i).matrix() @ t_BC)
+             for i in range(3)]
+    track = _track(builder, poses, POINT)
+    backend = Isam2Backend(CFG)
+    graph = gtsam.NonlinearFactorGraph()
+    noise = gtsam.noiseModel.Isotropic.Sigma(6, 0.01)
+    for i, pose in enumerate(poses):
+        graph.add(gtsam.PriorFactorPose3(X(i), pose, noise))
+    graph.add(builder.build(track))
+    backend.update(graph, _values(poses), {}, [])
+    assert builder.build(track).error(_values(poses)) == 0.0
+    for i, pose in enumerate(poses):
+        assert backend.estimate.atPose3(X(i)).equals(pose, 1e-6)
+
+
+def test_reprojection_singles_out_a_wrong_observation():
+    builder = SmartFactorBuilder(CFG)
+    poses = _poses(5)
+    offsets = [np.zeros(2)] * 5
+    offsets[3] = np.array([0.0, 9.0])  # 9 px off: an outlier at 1 px noise
+    rep = builder.reprojection(_track(builder, poses, POINT, offsets), _values(poses))
+    assert rep.status == "valid"
+    assert int(np.argmax(rep.whitened)) == 3
+    assert rep.whitened[3] > CFG["tracks.outlier_gate_sigma"]
+    assert np.delete(rep.whitened, 3).max() < rep.whitened[3] / 2
