@@ -85,6 +85,12 @@ vio_backend:
       relinearize_skip: 1
       factorization: CHOLESKY
       find_unused_factor_slots: true
+    fixed_lag:
+      lag_s: 2.0
+      lag_keyframes: 0
+      fej: true
+      max_iterations: 3
+      relative_error_tol: 0.0001
     recovery:
       max_speed: 20.0
       max_acc_bias: 2.0

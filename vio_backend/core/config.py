@@ -152,6 +152,17 @@ PARAMETERS: tuple[ParamSpec, ...] = (
     _p("isam2.factorization", "CHOLESKY", "Linear solver inside iSAM2.", choices=("CHOLESKY", "QR")),
     _p("isam2.find_unused_factor_slots", True, "Reuse the slots of removed factors (keeps the "
        "factor table from growing with every smart-factor update)."),
+    # --- Fixed-lag window ---
+    _p("fixed_lag.lag_s", 2.0, "Window length [s]: older keyframes are marginalized into the "
+       "prior.", min=0.05, max=600.0),
+    _p("fixed_lag.lag_keyframes", 0, "Window length in keyframes; when > 0 it is used instead "
+       "of fixed_lag.lag_s.", min=0, max=10000),
+    _p("fixed_lag.fej", True, "First-estimates Jacobians: variables of the marginalization "
+       "prior keep their linearization point in every factor (false only for ablation)."),
+    _p("fixed_lag.max_iterations", 3, "Levenberg-Marquardt iterations per keyframe.", min=1,
+       max=100),
+    _p("fixed_lag.relative_error_tol", 1e-4, "Stop iterating when the error decreases by less "
+       "than this fraction.", min=0.0, max=1.0),
     # --- Recovery ---
     _p("recovery.max_speed", 20.0, "A speed above this is divergence [m/s].", min=0.1),
     _p("recovery.max_acc_bias", 2.0, "An accelerometer bias above this is divergence [m/s^2].",
@@ -248,6 +259,9 @@ class Config:
         w, h = self["camera.resolution"]
         if w <= 0 or h <= 0:
             raise ConfigError("camera.resolution", f"must be > 0, got {w} x {h}")
+        if 0 < self["fixed_lag.lag_keyframes"] < 2:
+            raise ConfigError("fixed_lag.lag_keyframes",
+                              "must be 0 (use fixed_lag.lag_s) or at least 2")
         if self["keyframe.min_interval_s"] > self["keyframe.max_interval_s"]:
             raise ConfigError("keyframe.min_interval_s",
                               f"must not exceed keyframe.max_interval_s "

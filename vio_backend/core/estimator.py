@@ -67,6 +67,7 @@ class EstimatorStats:
     resets: int = 0
     outliers_rejected: int = 0
     zero_velocity_updates: int = 0
+    tracks_restarted: int = 0
     tracks_in_graph: int = 0
     last_solve_ms: float = 0.0
     last_error: str = ""
@@ -281,23 +282,7 @@ class Estimator:
         uv = self.smart.pixels(frame.xy)
         self._gate_predicted(frame, uv, selected, predicted.pose())
         ended = self.tracks.observe_keyframe(k, frame, uv, selected)
-        remove = list(self._remove_next)
-        grown: list[Track] = []
-        for track in ended:
-            if track.in_graph and track.dirty:
-                remove.append(track.slot)
-                if len(track) >= 2:
-                    factors.add(self.smart.build(track))
-                    grown.append(track)
-        for track in self.tracks.tracks.values():
-            if track.in_graph:
-                if track.dirty:
-                    remove.append(track.slot)
-                    factors.add(self.smart.build(track))
-                    grown.append(track)
-            elif self._ready_to_join(track, k, predicted.pose()):
-                factors.add(self.smart.build(track))
-                grown.append(track)
+        remove, grown = self._smart_factor_changes(k, ended, predicted.pose(), factors)
 
         solve_start = time.perf_counter()
         try:
@@ -309,9 +294,10 @@ class Estimator:
         self._remove_next = []
         for track, slot in zip(grown, slots[first_smart:]):
             track.slot, track.in_graph, track.dirty = slot, True, False
+        self._restart_folded_tracks()
         self.imu.consume_until(frame.t_ns)
         self.policy.accept(frame)
-        self._gate_solved(grown)
+        self._gate_solved([t for t in grown if t.in_graph])
         output = self._finish(k, frame.t_ns, start, solve_ms, len(frame), decision.reason)
         if output is not None and self._diverged(output.estimate):
             return self._recover(frame, "divergence: " + self.reason, start)
@@ -344,6 +330,55 @@ class Estimator:
         factors.add(gtsam.BetweenFactorPose3(X(k - 1), X(k), gtsam.Pose3(),
                                              gtsam.noiseModel.Diagonal.Sigmas(sigmas)))
         self.stats.zero_velocity_updates += 1
+
+    def _smart_factor_changes(self, k: int, ended: list[Track], predicted: gtsam.Pose3,
+                              factors: gtsam.NonlinearFactorGraph
+                              ) -> tuple[list[int], list[Track]]:
+        """Slots to remove and tracks whose (new) factor is appended to ``factors``.
+
+        A track in the graph is rebuilt when its observations changed (a new one, or an
+        outlier removed); the old factor goes by slot in the same update. Other tracks join
+        once ``_ready_to_join``. A track that ended keeps its factor as it is.
+        """
+        in_window = self._window_keyframes(k)
+        remove = list(self._remove_next)
+        grown: list[Track] = []
+        for track in [t for t in ended if t.in_graph] + list(self.tracks.tracks.values()):
+            if track.in_graph:
+                if track.dirty:
+                    remove.append(track.slot)
+                    if len(track) >= 2:
+                        factors.add(self.smart.build(track))
+                        grown.append(track)
+                    else:
+                        track.in_graph, track.slot = False, None
+                continue
+            if in_window is not None:
+                track.keep_keyframes(in_window)
+            if not track.ended and self._ready_to_join(track, k, predicted):
+                factors.add(self.smart.build(track))
+                grown.append(track)
+        return remove, grown
+
+    def _window_keyframes(self, k: int) -> set[int] | None:
+        """Keyframes whose pose is still in a fixed-lag window (None: iSAM2 keeps all)."""
+        keys = getattr(self._backend, "window_keys", None)
+        if keys is None:
+            return None
+        window = {gtsam.Symbol(key).index() for key in keys if gtsam.Symbol(key).chr() == ord("x")}
+        window.add(k)
+        return window
+
+    def _restart_folded_tracks(self) -> None:
+        """Tracks whose factor a fixed-lag window folded into its prior start afresh."""
+        folded = getattr(self._backend, "folded_slots", None)
+        if not folded:
+            return
+        for track in self.tracks.tracks.values():
+            if track.in_graph and track.slot in folded:
+                track.restart()
+                self.stats.tracks_restarted += 1
+
 
     def _ready_to_join(self, track: Track, k: int, predicted: gtsam.Pose3) -> bool:
         """Enough observations, a valid triangulation with every observation inside the

@@ -46,6 +46,21 @@ class Track:
         self.rejected += 1
         self.dirty = True
 
+    def restart(self) -> None:
+        """Forget every observation: its factor went into a marginalization prior, which
+        now holds that information. Only observations made from now on may feed a new
+        factor, so nothing is counted twice."""
+        self.keyframes, self.xy, self.uv = [], [], []
+        self.in_graph, self.slot, self.dirty = False, None, False
+
+    def keep_keyframes(self, keep: set[int] | frozenset[int]) -> None:
+        """Drop observations of keyframes that left the window (track not in the graph)."""
+        if any(kf not in keep for kf in self.keyframes):
+            kept = [i for i, kf in enumerate(self.keyframes) if kf in keep]
+            self.keyframes = [self.keyframes[i] for i in kept]
+            self.xy = [self.xy[i] for i in kept]
+            self.uv = [self.uv[i] for i in kept]
+
     def keep_newest(self, count: int) -> None:
         """Bound the track length: older observations are dropped from its factor."""
         if len(self.keyframes) > count:
