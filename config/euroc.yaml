@@ -95,7 +95,16 @@ vio_backend:
       max_speed: 20.0
       max_acc_bias: 2.0
       max_gyro_bias: 0.5
+    features:
+      raw_pixels: false
+      use_camera_info: true
+      n_cams: 1
+    node:
+      max_solve_s: 2.0
+      queue_margin: 2.0
+      path_max_poses: 10000
     frames:
+      imu: imu0
       odom: odom
       base_link: base_link
       publish_tf: true

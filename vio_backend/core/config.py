@@ -168,6 +168,25 @@ PARAMETERS: tuple[ParamSpec, ...] = (
     _p("recovery.max_acc_bias", 2.0, "An accelerometer bias above this is divergence [m/s^2].",
        min=0.01),
     _p("recovery.max_gyro_bias", 0.5, "A gyro bias above this is divergence [rad/s].", min=0.001),
+    # --- Feature input (read by the input adapter: node and replay alike) ---
+    _p("features.raw_pixels", False, "Feature tracks carry raw (distorted) pixels: their u, v "
+       "channels (or, without those, the points' x, y) are undistorted with the camera model "
+       "instead of reading the points as normalized coordinates."),
+    _p("features.use_camera_info", True, "With raw pixels: undistort with the intrinsics of the "
+       "newest camera_info message (until one arrives, and when false: the camera.* parameters)."),
+    _p("features.n_cams", 1, "Cameras encoded in the id channel of unnamed 5-channel (VINS-Mono) "
+       "messages: id = feature_id * n_cams + camera.", min=1, max=16),
+    # --- ROS 2 node: input queues and outputs ---
+    _p("node.max_solve_s", 2.0, "Longest keyframe solve the input queues must bridge [s]: the "
+       "GTSAM wrapper holds the GIL during a solve, so no callback runs meanwhile.",
+       min=0.01, max=60.0),
+    _p("node.queue_margin", 2.0, "Safety factor on the input queue depth: depth = imu.rate_hz * "
+       "node.max_solve_s * node.queue_margin.", min=1.0, max=100.0),
+    _p("node.path_max_poses", 10000, "Keyframes kept in the published path (oldest dropped "
+       "first); 0 keeps all.", min=0, max=10_000_000, read_only=False),
+    _p("frames.imu", "imu0", "IMU frame name. base_link is the IMU (body) frame; an identity "
+       "base_link -> imu transform goes on /tf_static so the sensor frames join the tree "
+       "(empty: none)."),
     # --- Output frames (used by the node; here so every host reads the same file) ---
     _p("frames.odom", "odom", "Frame of published poses (header.frame_id)."),
     _p("frames.base_link", "base_link", "Frame of the body (child_frame_id)."),
