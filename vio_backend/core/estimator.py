@@ -294,7 +294,7 @@ class Estimator:
         self._remove_next = []
         for track, slot in zip(grown, slots[first_smart:]):
             track.slot, track.in_graph, track.dirty = slot, True, False
-        self._restart_folded_tracks()
+        self._restart_folded_tracks(grown)
         self.imu.consume_until(frame.t_ns)
         self.policy.accept(frame)
         self._gate_solved([t for t in grown if t.in_graph])
@@ -369,12 +369,13 @@ class Estimator:
         window.add(k)
         return window
 
-    def _restart_folded_tracks(self) -> None:
-        """Tracks whose factor a fixed-lag window folded into its prior start afresh."""
+    def _restart_folded_tracks(self, touched: list[Track]) -> None:
+        """Tracks whose factor a fixed-lag window folded into its prior start afresh
+        (``touched``: the tracks of this update, ended ones included)."""
         folded = getattr(self._backend, "folded_slots", None)
         if not folded:
             return
-        for track in self.tracks.tracks.values():
+        for track in {id(t): t for t in [*self.tracks.tracks.values(), *touched]}.values():
             if track.in_graph and track.slot in folded:
                 track.restart()
                 self.stats.tracks_restarted += 1

@@ -1,24 +1,27 @@
-"""Fixed-lag sliding window with an explicit FEJ marginalization prior.
+"""Fixed-lag sliding window with an explicit marginalization prior kept at its first
+linearization point (FEJ).
 
 The window holds the newest keyframes (by time, ``fixed_lag.lag_s``, or by count,
 ``fixed_lag.lag_keyframes``). When a keyframe leaves, every factor touching its states is
-linearized at the current linearization point, the leaving variables are eliminated
-(the Schur complement of the linearized system), and what remains on the connected
-("separator") variables becomes a ``LinearContainerFactor``:
+linearized at the current estimate, the leaving variables are eliminated (the Schur
+complement Λ_rr − Λ_rm Λ_mm⁻¹ Λ_mr of the linearized system), and what remains on the
+connected ("separator") variables becomes a ``LinearContainerFactor``:
 
     r(x) = r_p + J_p (x ⊟ x0),   J_p and x0 frozen at the moment of marginalization.
 
-First-estimates Jacobians (FEJ, ``fixed_lag.fej``): the separator variables then keep x0
-as their linearization point in *every* factor, not only in the prior, so all Jacobians
-of a state are evaluated at one point and the linearized system keeps the nullspace of
-the unobservable directions (global position and yaw). Their estimate still moves, as
-x0 ⊕ δ. With FEJ off (the ablation) the other factors are relinearized at the current
-estimate while the prior stays at x0, the classic source of spurious information.
+That is the first-estimates prior (``fixed_lag.fej: true``). Its Jacobian never moves, so
+the directions the marginalized measurements could not observe (global position and yaw)
+stay without information, however the estimate moves later.
 
-The optimizer is a small Levenberg-Marquardt loop written here (rather than GTSAM's
-fixed-lag smoothers) because it has to control per-variable linearization points, and
-because the estimator must learn which factors were folded into the prior so it can
-stop feeding those tracks (see ``folded_slots``).
+The ablation (``fixed_lag.fej: false``) relinearizes the prior: before every solve the
+factors folded into the newest prior are linearized again at the current estimate of the
+separator (the marginalized states held at their last estimate) and re-eliminated. The
+prior's Jacobian then follows the estimate, which is what injects spurious information
+into the unobservable directions (measured by the gauge test and the NEES benchmark).
+
+The solver is a small Gauss-Newton / Levenberg-Marquardt loop over the window, written
+here so that the estimator learns which factors were folded into the prior
+(``folded_slots``) and can stop feeding those tracks.
 """
 from __future__ import annotations
 
@@ -36,17 +39,38 @@ LAMBDA_MAX = 1e5
 
 
 @dataclass
-class MarginalizationRecord:
-    """What one marginalization did (kept for diagnostics and tests)."""
+class Marginalization:
+    """One marginalization: which keys left, the factors folded, the prior it produced.
+
+    ``sources`` and ``marginal_values`` (the folded factors and the leaving states'
+    estimates) let the ablation relinearize the prior; with FEJ they are never used again.
+    """
 
     keys: list[int]
     separator: list[int]
-    prior_slots: list[int]
     folded_slots: list[int]
+    prior_slots: list[int]
+    sources: gtsam.NonlinearFactorGraph
+    marginal_values: gtsam.Values
+
+
+def schur_prior(factors: gtsam.NonlinearFactorGraph, values: gtsam.Values,
+                keys: list[int]) -> tuple[list[gtsam.GaussianFactor], list[int]]:
+    """Linearize ``factors`` at ``values`` and eliminate ``keys``: the Gaussian factors left
+    on the other variables, and those variables (the separator)."""
+    linear = factors.linearize(values)
+    ordering = gtsam.Ordering()
+    for key in keys:
+        ordering.push_back(key)
+    _, remaining = linear.eliminatePartialSequential(ordering)
+    kept = [remaining.at(i) for i in range(remaining.size())
+            if remaining.at(i) is not None and not remaining.at(i).empty()]
+    separator = sorted({key for factor in kept for key in factor.keys()})
+    return kept, separator
 
 
 class FixedLagBackend:
-    """Backend interface of ``Isam2Backend``: update / estimate / joint_covariance."""
+    """The backend interface of ``Isam2Backend``: update / estimate / joint_covariance."""
 
     name = "fixed_lag"
 
@@ -58,42 +82,44 @@ class FixedLagBackend:
         self.relative_tol = cfg["fixed_lag.relative_error_tol"]
         self._factors: dict[int, gtsam.NonlinearFactor] = {}
         self._key_slots: dict[int, set[int]] = {}
-        self._theta = gtsam.Values()  # linearization point
-        self._delta: dict[int, np.ndarray] = {}  # offsets of FEJ-fixed keys from theta
-        self._fixed: set[int] = set()
+        self._theta = gtsam.Values()
         self._timestamps: dict[int, float] = {}
         self._next_slot = 0
-        self.folded_slots: set[int] = set()  # factors folded into the prior by the last update
-        self.marginalizations: list[MarginalizationRecord] = []
-        self._estimate = gtsam.Values()
         self._linear: gtsam.GaussianFactorGraph | None = None
+        self._latest: Marginalization | None = None
+        self.folded_slots: set[int] = set()  # factors folded into the prior by the last update
+        self.marginalizations = 0
 
     # ------------------------------------------------------------------ interface
     def update(self, factors: gtsam.NonlinearFactorGraph, values: gtsam.Values,
                timestamps: dict[int, float], remove: list[int]) -> list[int]:
+        """Add factors and values, remove factors by slot, solve, then marginalize the
+        keyframes older than the lag. Returns the new factors' slots."""
         try:
             for slot in remove:
                 self._remove(slot)
             slots = [self._insert(factors.at(i)) for i in range(factors.size())]
             self._theta.insert(values)
             self._timestamps.update(timestamps)
+            if not self.fej:
+                self._relinearize_prior()
             self._optimize()
             self.folded_slots = set()
-            self._marginalize_old()  # the newest state's marginal is the same before and after
-            self._estimate = self._evaluation_point()
+            self._marginalize_old()
         except (RuntimeError, ValueError) as exc:
             raise SolverError(first_sentence(exc)) from exc
         return slots
 
     @property
     def estimate(self) -> gtsam.Values:
-        return self._estimate
+        return self._theta
 
     def joint_covariance(self, keys: list[int]) -> np.ndarray:
+        """Joint marginal of ``keys`` from the last linear system of the solve (the newest
+        states' marginal is the same before and after marginalizing the oldest)."""
         try:
-            # the linear system of the last iteration: one linearization fewer per keyframe,
-            # at a point at most one (converging) step away from the estimate
-            linear = self._linear if self._linear is not None else self._linearize()
+            linear = self._linear if self._linear is not None else self._graph().linearize(
+                self._theta)
             marginals = gtsam.Marginals(linear, self._theta.zeroVectors())
             key_vector = gtsam.KeyVector()
             for key in keys:
@@ -110,10 +136,12 @@ class FixedLagBackend:
     def window_keys(self) -> list[int]:
         return list(self._timestamps)
 
-    def prior_factors(self) -> list[gtsam.LinearContainerFactor]:
-        return [f for f in self._factors.values() if isinstance(f, gtsam.LinearContainerFactor)]
+    def prior_factors(self) -> dict[int, gtsam.LinearContainerFactor]:
+        """The marginalization prior(s) in the window, by slot."""
+        return {slot: f for slot, f in self._factors.items()
+                if isinstance(f, gtsam.LinearContainerFactor)}
 
-    # ------------------------------------------------------------------ graph bookkeeping
+    # ------------------------------------------------------------------ bookkeeping
     def _insert(self, factor: gtsam.NonlinearFactor) -> int:
         slot = self._next_slot
         self._next_slot += 1
@@ -122,12 +150,13 @@ class FixedLagBackend:
             self._key_slots.setdefault(key, set()).add(slot)
         return slot
 
-    def _remove(self, slot: int) -> None:
+    def _remove(self, slot: int) -> gtsam.NonlinearFactor:
         factor = self._factors.pop(slot, None)
         if factor is None:
             raise ValueError(f"factor slot {slot} is not in the window")
         for key in factor.keys():
             self._key_slots[key].discard(slot)
+        return factor
 
     def _graph(self) -> gtsam.NonlinearFactorGraph:
         graph = gtsam.NonlinearFactorGraph()
@@ -135,66 +164,29 @@ class FixedLagBackend:
             graph.add(factor)
         return graph
 
-    def _evaluation_point(self) -> gtsam.Values:
-        if not self._delta:
-            return gtsam.Values(self._theta)
-        zero = self._theta.zeroVectors()
-        delta = gtsam.VectorValues()
-        for key in self._theta.keys():
-            delta.insert(key, self._delta.get(key, zero.at(key)))
-        return self._theta.retract(delta)
-
-    def _linearize(self) -> gtsam.GaussianFactorGraph:
-        return self._graph().linearize(self._theta)
-
-    # ------------------------------------------------------------------ optimization
+    # ------------------------------------------------------------------ solving
     def _optimize(self) -> None:
-        """Gauss-Newton on the window, damped (Levenberg-Marquardt) only when a step would
-        increase the error, with FEJ keys held at their linearization point (their
-        estimate moves through ``_delta``). The last linear system is kept: the marginal
-        covariance is read from it."""
+        """Gauss-Newton over the window, damped (Levenberg-Marquardt) only when a step
+        would increase the error. The last linear system is kept for the covariance."""
         graph = self._graph()
-        error = graph.error(self._evaluation_point())
+        error = graph.error(self._theta)
         for _ in range(self.max_iterations):
             linear = graph.linearize(self._theta)
             self._linear = linear
             lam = 0.0
             while True:
-                step = self._solve_damped(linear, lam)
-                candidate = self._theta.retract(step)
+                candidate = self._theta.retract(_solve(linear, self._theta, lam))
                 new_error = graph.error(candidate)
                 if new_error <= error:
                     break
                 lam = LAMBDA_INITIAL if lam == 0.0 else lam * LAMBDA_FACTOR
                 if lam > LAMBDA_MAX:
                     return  # no step decreases the error: keep the current solution
-            self._accept(candidate, step)
+            self._theta = candidate
             converged = error - new_error <= self.relative_tol * max(error, 1e-12)
             error = new_error
             if converged:
                 return
-
-    def _solve_damped(self, linear: gtsam.GaussianFactorGraph, lam: float) -> gtsam.VectorValues:
-        """The step from theta minimizing the linearized error (+ λ|δ − δ_now|² if λ > 0)."""
-        if lam == 0.0:
-            return linear.optimize()
-        damped = gtsam.GaussianFactorGraph()
-        damped.push_back(linear)
-        zero = self._theta.zeroVectors()
-        sigma = gtsam.noiseModel.Isotropic.Sigma
-        for key in self._theta.keys():
-            dim = zero.at(key).shape[0]
-            target = self._delta.get(key, np.zeros(dim))
-            damped.push_back(gtsam.JacobianFactor(key, np.eye(dim), target,
-                                                  sigma(dim, 1 / np.sqrt(lam))))
-        return damped.optimize()
-
-    def _accept(self, candidate: gtsam.Values, step: gtsam.VectorValues) -> None:
-        """Move the linearization point to ``candidate``, except for FEJ-fixed keys, which
-        keep theta = x0 and carry the step as their offset."""
-        for key in self._fixed:
-            self._delta[key] = np.asarray(step.at(key))
-        self._theta = _merge(candidate, self._theta, self._fixed) if self._fixed else candidate
 
     # ------------------------------------------------------------------ marginalization
     def _cutoff(self) -> float:
@@ -207,58 +199,66 @@ class FixedLagBackend:
 
     def _marginalize_old(self) -> None:
         cutoff = self._cutoff()
-        leaving = [k for k, t in self._timestamps.items() if t < cutoff]
+        leaving = sorted(k for k, t in self._timestamps.items() if t < cutoff)
         if leaving:
             self._marginalize(leaving)
 
     def _marginalize(self, keys: list[int]) -> None:
         """Replace every factor touching ``keys`` by the Schur complement on the rest."""
         slots = sorted(set().union(*(self._key_slots.get(k, set()) for k in keys)))
-        involved = gtsam.NonlinearFactorGraph()
+        sources = gtsam.NonlinearFactorGraph()
         for slot in slots:
-            involved.add(self._factors[slot])
-        linear = involved.linearize(self._theta)
-        ordering = gtsam.Ordering()
-        for key in keys:
-            ordering.push_back(key)
-        _, remaining = linear.eliminatePartialSequential(ordering)
-        separator = sorted({key for i in range(remaining.size())
-                            for key in remaining.at(i).keys()})
+            sources.add(self._factors[slot])
+        gaussians, separator = schur_prior(sources, self._theta, keys)
+        marginal_values = _subset(self._theta, keys)
         for slot in slots:
             self._remove(slot)
         for key in keys:
             self._theta.erase(key)
-            self._delta.pop(key, None)
-            self._fixed.discard(key)
             self._timestamps.pop(key, None)
             self._key_slots.pop(key, None)
         point = _subset(self._theta, separator)
-        prior_slots = []
-        for i in range(remaining.size()):
-            factor = remaining.at(i)
-            if factor is None or factor.empty():
-                continue
-            prior_slots.append(self._insert(gtsam.LinearContainerFactor(factor, point)))
-        if self.fej:
-            self._fixed.update(separator)
+        prior_slots = [self._insert(gtsam.LinearContainerFactor(g, point)) for g in gaussians]
         self.folded_slots.update(slots)
-        self.marginalizations.append(MarginalizationRecord(keys, separator, prior_slots, slots))
+        self.marginalizations += 1
+        self._latest = Marginalization(keys, separator, slots, prior_slots, sources,
+                                       marginal_values)
+
+    def _relinearize_prior(self) -> None:
+        """Ablation: rebuild the newest prior from its folded factors at the current
+        estimate of the separator (older priors inside it stay as they were)."""
+        m = self._latest
+        if m is None or any(slot not in self._factors for slot in m.prior_slots):
+            return  # folded into a newer prior already
+        values = gtsam.Values(m.marginal_values)
+        values.insert(_subset(self._theta, m.separator))
+        gaussians, _ = schur_prior(m.sources, values, m.keys)
+        point = _subset(self._theta, m.separator)
+        for slot in m.prior_slots:
+            self._remove(slot)
+        m.prior_slots = [self._insert(gtsam.LinearContainerFactor(g, point)) for g in gaussians]
+
+
+def _solve(linear: gtsam.GaussianFactorGraph, theta: gtsam.Values,
+           lam: float) -> gtsam.VectorValues:
+    """The step minimizing the linearized error, plus λ|δ|² when λ > 0."""
+    if lam == 0.0:
+        return linear.optimize()
+    damped = gtsam.GaussianFactorGraph()
+    damped.push_back(linear)
+    zero = theta.zeroVectors()
+    for key in theta.keys():
+        dim = zero.at(key).shape[0]
+        damped.push_back(gtsam.JacobianFactor(
+            key, np.eye(dim), np.zeros(dim), gtsam.noiseModel.Isotropic.Sigma(dim, 1 / np.sqrt(lam))))
+    return damped.optimize()
 
 
 def _subset(values: gtsam.Values, keys: list[int]) -> gtsam.Values:
-    """The entries of ``values`` for ``keys`` (a copy)."""
-    out = gtsam.Values()
-    out.insert(values)
+    """A copy of the entries of ``values`` for ``keys``."""
+    wanted = set(keys)
+    out = gtsam.Values(values)
     for key in list(out.keys()):
-        if key not in keys:
+        if key not in wanted:
             out.erase(key)
     return out
-
-
-def _merge(candidate: gtsam.Values, theta: gtsam.Values, fixed: set[int]) -> gtsam.Values:
-    """``candidate`` everywhere except the FEJ-fixed keys, which keep ``theta``."""
-    merged = gtsam.Values()
-    merged.insert(candidate)
-    held = _subset(theta, list(fixed))
-    merged.update(held)
-    return merged
