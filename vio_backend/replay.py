@@ -31,6 +31,7 @@ from .io.messages import RosbagsTypes, odometry_msg, posestamped_to_pose
 TOPIC_IMU = "/imu0"
 TOPIC_FEATURES = "/cam0/features"
 TOPIC_GROUNDTRUTH = "/groundtruth"
+TOPIC_CAMERA_INFO = "/cam0/camera_info"
 TOPIC_ODOMETRY = "/vio/odometry"
 REQUIRED = {TOPIC_IMU: "sensor_msgs/msg/Imu", TOPIC_FEATURES: "sensor_msgs/msg/PointCloud"}
 
@@ -118,6 +119,8 @@ def run_replay(bag: str | Path, out_dir: str | Path, cfg: Config,
     topics: dict[str, str | None] = dict(REQUIRED)
     if reference is None and TOPIC_GROUNDTRUTH in summary.topics:
         topics[TOPIC_GROUNDTRUTH] = "geometry_msgs/msg/PoseStamped"
+    if adapter.wants_camera_info and TOPIC_CAMERA_INFO in summary.topics:
+        topics[TOPIC_CAMERA_INFO] = "sensor_msgs/msg/CameraInfo"
     progress = Progress(summary.duration_s, stream)
     t_first: int | None = None
     error = None
@@ -129,6 +132,8 @@ def run_replay(bag: str | Path, out_dir: str | Path, cfg: Config,
                 outputs += adapter.on_imu(msg)
             elif topic == TOPIC_FEATURES:
                 outputs += adapter.on_features(msg)
+            elif topic == TOPIC_CAMERA_INFO:
+                adapter.on_camera_info(msg)
             else:
                 pose = posestamped_to_pose(msg)
                 gt_rows.append((pose.t_ns, pose.position, pose.quat_xyzw))

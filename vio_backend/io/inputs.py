@@ -4,14 +4,25 @@ The rclpy node and the offline replay both hand their messages to an ``InputAdap
 It converts them (``messages``), counts and reports what it had to drop, and notices time
 going backwards (a looped bag, a restarted ``ros2 bag play``), which resets the estimator.
 Warnings are rate-limited per kind so a broken publisher cannot flood the log.
+
+Raw-pixel tracks (``features.raw_pixels``): a front-end that publishes distorted pixels
+instead of normalized points gets them undistorted here, with the intrinsics of the newest
+``camera_info`` message (``features.use_camera_info``) or, until one arrives, those of the
+``camera.*`` parameters. The pixels are the ``u``, ``v`` channels, or the points' x, y when
+the message has no such channels.
 """
 from __future__ import annotations
 
 from dataclasses import dataclass, field
 from typing import Any, Callable
 
+import numpy as np
+
+from ..core.camera import CameraModel
 from ..core.estimator import Estimator, KeyframeOutput
-from .messages import MessageError, features_from_msg, imu_from_msg
+from ..core.types import FeatureFrame
+from .messages import (MessageError, ParsedFeatures, camera_from_info, features_from_msg,
+                       imu_from_msg)
 
 # An IMU stamp this far behind the newest one is a jump back in time, not a late sample.
 TIME_JUMP_BACK_NS = 500_000_000
@@ -26,18 +37,46 @@ class InputCounters:
     dropped_features: int = 0
     imu_refused: int = 0
     time_jumps: int = 0
+    camera_info_messages: int = 0
+    malformed_camera_info: int = 0
 
 
 @dataclass
 class InputAdapter:
-    """Feeds one estimator; ``warn`` receives human-readable, rate-limited warnings."""
+    """Feeds one estimator; ``warn`` receives human-readable, rate-limited warnings.
+
+    ``n_cams``, ``raw_pixels`` and ``use_camera_info`` default (None) to the estimator's
+    configuration (``features.*``), so every host reads them the same way; ``camera`` is
+    the model raw pixels are undistorted with until a camera_info message replaces it
+    (default: the ``camera.*`` parameters).
+    """
 
     estimator: Estimator
     warn: Callable[[str], None] = print
-    n_cams: int = 1
+    n_cams: int | None = None
+    raw_pixels: bool | None = None
+    use_camera_info: bool | None = None
+    camera: CameraModel | None = None
     counters: InputCounters = field(default_factory=InputCounters)
     _last_imu_ns: int | None = None
     _last_warned: dict = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        cfg = self.estimator.cfg
+        if self.n_cams is None:
+            self.n_cams = int(cfg["features.n_cams"])
+        if self.raw_pixels is None:
+            self.raw_pixels = bool(cfg["features.raw_pixels"])
+        if self.use_camera_info is None:
+            self.use_camera_info = bool(cfg["features.use_camera_info"])
+        if self.camera is None:
+            self.camera = CameraModel.from_config(cfg)
+        self.camera_source = "configured"
+
+    @property
+    def wants_camera_info(self) -> bool:
+        """Whether camera_info messages change anything (hosts subscribe only then)."""
+        return bool(self.raw_pixels and self.use_camera_info)
 
     def _warn(self, kind: str, t_ns: int, text: str) -> None:
         last = self._last_warned.get(kind)
@@ -79,9 +118,41 @@ class InputAdapter:
             self._warn("features", t_ns, f"feature message dropped: {exc} "
                        f"({self.counters.malformed_feature_messages} so far)")
             return []
+        if self.raw_pixels:
+            parsed = self._undistort(parsed)
         if parsed.dropped:
             self.counters.dropped_features += parsed.dropped
             self._warn("feature values", parsed.frame.t_ns,
                        f"{parsed.dropped} unusable features dropped (non-finite or bad id); "
                        f"{self.counters.dropped_features} so far")
         return self.estimator.add_features(parsed.frame)
+
+    def on_camera_info(self, msg: Any) -> None:
+        """Take the intrinsics of a sensor_msgs/CameraInfo for raw-pixel undistortion."""
+        self.counters.camera_info_messages += 1
+        if not self.wants_camera_info:
+            return
+        try:
+            camera = camera_from_info(msg)
+        except MessageError as exc:
+            self.counters.malformed_camera_info += 1
+            self._warn("camera_info", self._last_imu_ns or 0,
+                       f"camera_info ignored: {exc} ({self.counters.malformed_camera_info} "
+                       "so far); raw pixels are undistorted with the "
+                       f"{self.camera_source} intrinsics")
+            return
+        self.camera = camera
+        self.camera_source = "camera_info"
+
+    def _undistort(self, parsed: ParsedFeatures) -> ParsedFeatures:
+        """Replace the frame's points by the undistorted normalized coordinates of its raw
+        pixels (the u, v channels, or the points themselves); unusable results are dropped."""
+        frame = parsed.frame
+        pixels = parsed.uv if parsed.uv is not None else frame.xy
+        xy = self.camera.undistort(pixels) if len(frame) else np.zeros((0, 2))
+        keep = np.flatnonzero(np.all(np.isfinite(xy), axis=1))
+        undistorted = FeatureFrame(frame.t_ns, frame.ids[keep], xy[keep],
+                                   frame.camera_ids[keep])
+        return ParsedFeatures(undistorted, np.asarray(pixels)[keep],
+                              None if parsed.velocity is None else parsed.velocity[keep],
+                              parsed.dropped + len(frame) - len(keep))
