@@ -89,6 +89,7 @@ vio_backend:
       lag_s: 2.0
       lag_keyframes: 0
       fej: true
+      ablation_depth: 20
       max_iterations: 3
       relative_error_tol: 0.0001
     recovery:

@@ -159,6 +159,8 @@ PARAMETERS: tuple[ParamSpec, ...] = (
        "of fixed_lag.lag_s.", min=0, max=10000),
     _p("fixed_lag.fej", True, "First-estimates Jacobians: variables of the marginalization "
        "prior keep their linearization point in every factor (false only for ablation)."),
+    _p("fixed_lag.ablation_depth", 20, "With fixed_lag.fej false: how many of the latest "
+       "marginalizations the relinearized prior is rebuilt from.", min=1, max=10000),
     _p("fixed_lag.max_iterations", 3, "Levenberg-Marquardt iterations per keyframe.", min=1,
        max=100),
     _p("fixed_lag.relative_error_tol", 1e-4, "Stop iterating when the error decreases by less "

@@ -14,10 +14,12 @@ the directions the marginalized measurements could not observe (global position 
 stay without information, however the estimate moves later.
 
 The ablation (``fixed_lag.fej: false``) relinearizes the prior: before every solve the
-factors folded into the newest prior are linearized again at the current estimate of the
-separator (the marginalized states held at their last estimate) and re-eliminated. The
-prior's Jacobian then follows the estimate, which is what injects spurious information
-into the unobservable directions (measured by the gauge test and the NEES benchmark).
+nonlinear factors folded by the last ``fixed_lag.ablation_depth`` marginalizations are
+linearized again, the marginalized states at the estimates they left with and the window
+states at their current estimate, and re-eliminated. The prior's Jacobian then follows
+the estimate while the states it was built from do not, so the linearized system no
+longer has the nullspace of the unobservable directions: the spurious information FEJ
+exists to prevent (measured by the gauge test and the NEES benchmark).
 
 The solver is a small Gauss-Newton / Levenberg-Marquardt loop over the window, written
 here so that the estimator learns which factors were folded into the prior
@@ -25,6 +27,7 @@ here so that the estimator learns which factors were folded into the prior
 """
 from __future__ import annotations
 
+from collections import deque
 from dataclasses import dataclass
 
 import gtsam
@@ -40,18 +43,15 @@ LAMBDA_MAX = 1e5
 
 @dataclass
 class Marginalization:
-    """One marginalization: which keys left, the factors folded, the prior it produced.
-
-    ``sources`` and ``marginal_values`` (the folded factors and the leaving states'
-    estimates) let the ablation relinearize the prior; with FEJ they are never used again.
-    """
+    """One marginalization, as the relinearizing ablation needs it: the keys that left,
+    their estimates then, the nonlinear factors folded, the priors folded with them
+    (``inputs``) and the prior factors it produced (``outputs``)."""
 
     keys: list[int]
-    separator: list[int]
-    folded_slots: list[int]
-    prior_slots: list[int]
-    sources: gtsam.NonlinearFactorGraph
     marginal_values: gtsam.Values
+    nonlinear: list[gtsam.NonlinearFactor]
+    inputs: list[gtsam.LinearContainerFactor]
+    outputs: list[gtsam.LinearContainerFactor]
 
 
 def schur_prior(factors: gtsam.NonlinearFactorGraph, values: gtsam.Values,
@@ -86,8 +86,9 @@ class FixedLagBackend:
         self._timestamps: dict[int, float] = {}
         self._next_slot = 0
         self._linear: gtsam.GaussianFactorGraph | None = None
-        self._latest: Marginalization | None = None
+        self._history: deque[Marginalization] = deque(maxlen=cfg["fixed_lag.ablation_depth"])
         self.folded_slots: set[int] = set()  # factors folded into the prior by the last update
+        self.prior_points: dict[int, gtsam.Values] = {}  # linearization point x0 of each prior
         self.marginalizations = 0
 
     # ------------------------------------------------------------------ interface
@@ -151,6 +152,7 @@ class FixedLagBackend:
         return slot
 
     def _remove(self, slot: int) -> gtsam.NonlinearFactor:
+        self.prior_points.pop(slot, None)
         factor = self._factors.pop(slot, None)
         if factor is None:
             raise ValueError(f"factor slot {slot} is not in the window")
@@ -206,9 +208,10 @@ class FixedLagBackend:
     def _marginalize(self, keys: list[int]) -> None:
         """Replace every factor touching ``keys`` by the Schur complement on the rest."""
         slots = sorted(set().union(*(self._key_slots.get(k, set()) for k in keys)))
+        folded = [self._factors[slot] for slot in slots]
         sources = gtsam.NonlinearFactorGraph()
-        for slot in slots:
-            sources.add(self._factors[slot])
+        for factor in folded:
+            sources.add(factor)
         gaussians, separator = schur_prior(sources, self._theta, keys)
         marginal_values = _subset(self._theta, keys)
         for slot in slots:
@@ -218,25 +221,45 @@ class FixedLagBackend:
             self._timestamps.pop(key, None)
             self._key_slots.pop(key, None)
         point = _subset(self._theta, separator)
-        prior_slots = [self._insert(gtsam.LinearContainerFactor(g, point)) for g in gaussians]
+        outputs = [gtsam.LinearContainerFactor(g, point) for g in gaussians]
+        for factor in outputs:
+            self.prior_points[self._insert(factor)] = point
         self.folded_slots.update(slots)
         self.marginalizations += 1
-        self._latest = Marginalization(keys, separator, slots, prior_slots, sources,
-                                       marginal_values)
+        if not self.fej:
+            priors = [f for f in folded if isinstance(f, gtsam.LinearContainerFactor)]
+            self._history.append(Marginalization(
+                keys, marginal_values,
+                [f for f in folded if not isinstance(f, gtsam.LinearContainerFactor)],
+                priors, outputs))
 
     def _relinearize_prior(self) -> None:
-        """Ablation: rebuild the newest prior from its folded factors at the current
-        estimate of the separator (older priors inside it stay as they were)."""
-        m = self._latest
-        if m is None or any(slot not in self._factors for slot in m.prior_slots):
-            return  # folded into a newer prior already
-        values = gtsam.Values(m.marginal_values)
-        values.insert(_subset(self._theta, m.separator))
-        gaussians, _ = schur_prior(m.sources, values, m.keys)
-        point = _subset(self._theta, m.separator)
-        for slot in m.prior_slots:
+        """Ablation: rebuild the prior of the last marginalizations at the current estimate
+        (see the module docstring). Priors older than the history stay as they were."""
+        if not self._history:
+            return
+        chain = list(self._history)
+        rebuilt = {id(f) for m in chain for f in m.outputs}
+        graph = gtsam.NonlinearFactorGraph()
+        values = gtsam.Values()
+        for m in chain:
+            for factor in m.nonlinear + [f for f in m.inputs if id(f) not in rebuilt]:
+                graph.add(factor)
+            values.insert(m.marginal_values)
+        window = {key for i in range(graph.size()) for key in graph.at(i).keys()}
+        window -= {key for m in chain for key in m.keys}
+        missing = [key for key in window if not self._theta.exists(key)]
+        if missing:  # a state that left outside this chain: cannot rebuild, keep as is
+            return
+        values.insert(_subset(self._theta, sorted(window)))
+        gaussians, separator = schur_prior(graph, values, [k for m in chain for k in m.keys])
+        stale = [slot for slot, f in self._factors.items() if id(f) in rebuilt]
+        for slot in stale:
             self._remove(slot)
-        m.prior_slots = [self._insert(gtsam.LinearContainerFactor(g, point)) for g in gaussians]
+        point = _subset(self._theta, separator)
+        chain[-1].outputs = [gtsam.LinearContainerFactor(g, point) for g in gaussians]
+        for factor in chain[-1].outputs:
+            self.prior_points[self._insert(factor)] = point
 
 
 def _solve(linear: gtsam.GaussianFactorGraph, theta: gtsam.Values,
