@@ -1,0 +1,186 @@
+"""The fixed-lag window: exact marginalization, a frozen first-estimate prior, nothing
+counted twice, the gauge left unobserved, consistency and accuracy against iSAM2."""
+import gtsam
+import numpy as np
+import pytest
+from gtsam.symbol_shorthand import X
+
+from vio_backend.core.config import Config
+from vio_backend.core.covariance import pose_cov_gtsam_to_ros
+from vio_backend.core.estimator import Estimator
+from vio_backend.core.fixed_lag_backend import FixedLagBackend, schur_prior
+from vio_backend.eval.consistency import PublishedPose, pose_nees
+from vio_backend.eval.metrics import ate
+from vio_backend.replay import trajectory_of
+from vio_backend.sim import feed
+from vio_backend.sim.bag_maker import synthetic_recording
+from vio_backend.sim.features import TrackParams
+
+FL = Config({"backend": "fixed_lag"})
+
+
+def _linear_toy(rng, n_vars=5, dim=2, n_factors=9):
+    """A random linear-Gaussian problem as nonlinear factors on vector variables."""
+    graph = gtsam.NonlinearFactorGraph()
+    values = gtsam.Values()
+    for k in range(n_vars):
+        values.insert(k, rng.normal(size=dim))
+    for _ in range(n_factors):
+        a, b = rng.choice(n_vars, size=2, replace=False)
+        jac = gtsam.JacobianFactor(int(a), rng.normal(size=(3, dim)), int(b),
+                                   rng.normal(size=(3, dim)), rng.normal(size=3),
+                                   gtsam.noiseModel.Diagonal.Sigmas(rng.uniform(0.5, 2, 3)))
+        graph.add(gtsam.LinearContainerFactor(jac, values))
+    for k in range(n_vars):  # keep it well posed
+        graph.add(gtsam.LinearContainerFactor(gtsam.JacobianFactor(
+            k, np.eye(dim), np.zeros(dim), gtsam.noiseModel.Isotropic.Sigma(dim, 10.0)), values))
+    return graph, values
+
+
+def _information(factors, keys):
+    g = gtsam.GaussianFactorGraph()
+    for f in factors:
+        g.push_back(f)
+    ordering = gtsam.Ordering()
+    for k in keys:
+        ordering.push_back(k)
+    return g.hessian(ordering)[0]
+
+
+def test_marginalization_is_the_exact_schur_complement_not_conditioning():
+    rng = np.random.default_rng(4)
+    graph, values = _linear_toy(rng)
+    marg, rest = [0, 2], [1, 3, 4]
+    dense = _information([graph.linearize(values).at(i) for i in range(graph.size())], marg + rest)
+    m = 2 * len(marg)
+    L_mm, L_mr, L_rr = dense[:m, :m], dense[:m, m:], dense[m:, m:]
+    exact = L_rr - L_mr.T @ np.linalg.solve(L_mm, L_mr)
+    prior, separator = schur_prior(graph, values, marg)
+    assert separator == rest
+    ours = _information(prior, rest)
+    assert np.allclose(ours, exact, atol=1e-9, rtol=0)
+    conditioned = L_rr  # fixing the marginalized variables instead
+    assert np.abs(conditioned - exact).max() > 1e-2
+
+
+def _pose_chain_backend(cfg, n=6):
+    backend = FixedLagBackend(cfg)
+    noise = gtsam.noiseModel.Isotropic.Sigma(6, 0.1)
+    graph = gtsam.NonlinearFactorGraph()
+    values = gtsam.Values()
+    graph.add(gtsam.PriorFactorPose3(X(0), gtsam.Pose3(), noise))
+    values.insert(X(0), gtsam.Pose3())
+    stamps = {X(0): 0.0}
+    step = gtsam.Pose3(gtsam.Rot3.Rz(0.1), np.array([1.0, 0.0, 0.0]))
+    backend.update(graph, values, stamps, [])
+    for k in range(1, n):
+        graph = gtsam.NonlinearFactorGraph()
+        graph.add(gtsam.BetweenFactorPose3(X(k - 1), X(k), step, noise))
+        values = gtsam.Values()
+        values.insert(X(k), backend.estimate.atPose3(X(k - 1)).compose(step))
+        backend.update(graph, values, {X(k): float(k)}, [])
+    return backend, noise
+
+
+@pytest.mark.parametrize("fej", [True, False])
+def test_prior_keeps_its_linearization_point_and_jacobian(fej):
+    """Marginalize once, then pull the separator with new measurements: with FEJ the
+    prior's x0 and Jacobian stay as they were; the ablation relinearizes them."""
+    cfg = Config({"backend": "fixed_lag", "fixed_lag.lag_s": 3.5, "fixed_lag.fej": fej})
+    backend, noise = _pose_chain_backend(cfg, n=6)  # stamps 0..5: keys 0, 1 marginalized
+    (slot, prior), = backend.prior_factors().items()
+    x0 = gtsam.Values(backend.prior_points[slot])
+    jacobian = prior.factor().jacobian()[0].copy()
+    for _ in range(3):  # strong measurements that move x2, the separator; no marginalization
+        graph = gtsam.NonlinearFactorGraph()
+        graph.add(gtsam.PriorFactorPose3(X(2), gtsam.Pose3(gtsam.Rot3.Rz(0.5), np.array([2.5, 0.5, 0.0])),
+                                         gtsam.noiseModel.Isotropic.Sigma(6, 0.01)))
+        backend.update(graph, gtsam.Values(), {}, [])
+    moved = backend.estimate.atPose3(X(2))
+    assert not moved.equals(x0.atPose3(X(2)), 0.1)  # the estimate did move
+    (slot_after, prior_after), = backend.prior_factors().items()
+    same_point = backend.prior_points[slot_after].atPose3(X(2)).equals(x0.atPose3(X(2)), 1e-12)
+    same_jacobian = np.allclose(prior_after.factor().jacobian()[0], jacobian, atol=1e-12)
+    if fej:
+        assert slot_after == slot and same_point and same_jacobian
+    else:
+        assert not same_point and not same_jacobian
+
+
+def test_lag_in_keyframes_bounds_the_window():
+    cfg = Config({"backend": "fixed_lag", "fixed_lag.lag_keyframes": 4})
+    backend, _ = _pose_chain_backend(cfg, n=10)
+    assert sorted(gtsam.Symbol(k).index() for k in backend.window_keys) == [6, 7, 8, 9]
+
+
+@pytest.fixture(scope="module")
+def fixed_lag_run():
+    """A 30 s synthetic run, recording which (track, keyframe) observations went into the
+    prior (the tracks whose factor was folded, seen just before they restart) and which
+    observations every smart factor in the window holds after each keyframe."""
+    recording = synthetic_recording(FL, TrackParams(), seed=3, duration_s=30.0)
+    estimator = Estimator(FL)
+    seen_in_prior: set[tuple[int, int]] = set()
+    violations: list[tuple[int, int]] = []
+    restart = estimator._restart_folded_tracks
+
+    def watching_restart(touched):
+        folded = estimator._backend.folded_slots
+        for track in [*estimator.tracks.tracks.values(), *touched]:
+            if track.in_graph and track.slot in folded:
+                seen_in_prior.update((track.track_id, kf) for kf in track.keyframes)
+        restart(touched)
+
+    estimator._restart_folded_tracks = watching_restart
+    outputs = []
+    for event in feed.events(recording):
+        new = estimator.add_imu(event) if hasattr(event, "acc") else estimator.add_features(event)
+        outputs += new
+        if new:
+            for track in estimator.tracks.in_graph():
+                violations += [(track.track_id, kf) for kf in track.keyframes
+                               if (track.track_id, kf) in seen_in_prior]
+    return recording, estimator, outputs, seen_in_prior, violations
+
+
+def test_no_observation_is_counted_twice(fixed_lag_run):
+    """Once a track's factor is folded into the prior, no later factor holds any of the
+    observations it held (the track restarts with new observations only)."""
+    _, estimator, _, seen_in_prior, violations = fixed_lag_run
+    assert estimator.stats.tracks_restarted > 50
+    assert len(seen_in_prior) > 1000
+    assert violations == []
+
+
+def test_yaw_variance_never_drops_below_start_and_position_variance_grows(fixed_lag_run):
+    recording, _, outputs, _, _ = fixed_lag_run
+    ros = [pose_cov_gtsam_to_ros(o.estimate.pose_cov, o.estimate.R_WB) for o in outputs]
+    yaw = np.array([c[5, 5] for c in ros])
+    position = np.array([np.trace(c[:3, :3]) for c in ros])
+    assert yaw.min() >= yaw[0] * (1 - 1e-6)
+    assert yaw[-1] > 10 * yaw[0]
+    path = np.cumsum(np.r_[0, np.linalg.norm(np.diff([o.estimate.p_WB for o in outputs], axis=0), axis=1)])
+    # position variance grows with the distance travelled (a monotone trend, not noise)
+    assert np.corrcoef(path, position)[0, 1] > 0.8
+    assert position[-1] > 20 * position[0]
+
+
+def test_fixed_lag_is_consistent_on_short_runs(fixed_lag_run):
+    recording, _, outputs, _, _ = fixed_lag_run
+    published = [PublishedPose(o.estimate.t_ns, o.estimate.R_WB, o.estimate.p_WB,
+                               pose_cov_gtsam_to_ros(o.estimate.pose_cov, o.estimate.R_WB))
+                 for o in outputs]
+    result = pose_nees(published, recording.groundtruth).summary()
+    # a single run: a wide band (the 10-seed band is in benchmarks/consistency.py)
+    assert 1.5 < result["pose_nees_mean"] < 18.0
+    assert 0.5 < result["orientation_nees_mean"] < 9.0
+
+
+def test_fixed_lag_accuracy_is_within_25_percent_of_isam2(fixed_lag_run):
+    recording, estimator, outputs, _, _ = fixed_lag_run
+    assert estimator.stats.solver_failures == 0
+    fixed = ate(trajectory_of(outputs), recording.groundtruth).rmse_m
+    full = ate(trajectory_of(feed.run(Estimator(Config()), recording)),
+               recording.groundtruth).rmse_m
+    assert fixed <= 1.25 * full
+    assert fixed < 0.05
