@@ -21,7 +21,8 @@ from .core.config import Config
 from .core.covariance import odometry_covariances
 from .core.estimator import Estimator, KeyframeOutput
 from .core.geometry import rot_to_quat
-from .eval.plots import plot_trajectory
+from .eval.consistency import NeesResult, PublishedPose, pose_nees
+from .eval.plots import plot_errors_with_bounds, plot_trajectory
 from .eval.report import build_metrics, format_summary, write_metrics
 from .io.bag import BagError, BagSummary, BagWriter, bag_summary, read_messages
 from .io.groundtruth import Trajectory, read_trajectory, write_tum
@@ -178,6 +179,12 @@ def _write_outputs(out_dir: Path, outputs: list[KeyframeOutput], estimator: Esti
                              "solve_ms": _percentiles([o.solve_ms for o in outputs])}
     if error is not None:
         extra["error"] = error
+    nees = _consistency(outputs, estimator.gyro_rate_variance, reference)
+    if nees is not None:
+        extra["consistency"] = nees.summary()
+        plot_errors_with_bounds(out_dir / "errors.png", (nees.t_ns - nees.t_ns[0]) * 1e-9,
+                                nees.errors, nees.sigmas,
+                                title=f"pose error and ±3σ ({estimator.cfg['backend']})")
     metrics = build_metrics(num_keyframes=len(outputs), wall_time_s=wall,
                             bag_duration_s=duration_s,
                             keyframe_update_ms=[o.update_ms for o in outputs],
@@ -189,6 +196,19 @@ def _write_outputs(out_dir: Path, outputs: list[KeyframeOutput], estimator: Esti
         plot_trajectory(out_dir / "trajectory.png", trajectory, reference,
                         title=f"vio_backend ({estimator.cfg['backend']})")
     return metrics
+
+
+def _consistency(outputs: list[KeyframeOutput], gyro_var: float,
+                 reference: Trajectory | None) -> NeesResult | None:
+    """NEES of the published poses (the covariance written to the odometry bag)."""
+    if reference is None or len(outputs) < 2:
+        return None
+    published = [PublishedPose(o.estimate.t_ns, o.estimate.R_WB, o.estimate.p_WB,
+                               odometry_covariances(o.estimate, gyro_var)[0]) for o in outputs]
+    try:
+        return pose_nees(published, reference)
+    except ValueError:
+        return None  # the ground truth does not cover the run
 
 
 def _percentiles(values: list[float]) -> dict[str, float | None]:
