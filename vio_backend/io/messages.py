@@ -69,6 +69,11 @@ class MessageTypes(ABC):
     def float64_seq(self, values: np.ndarray | Sequence[float]) -> Any:
         """A ``float64[]`` field value."""
 
+    def byte(self, value: int) -> Any:
+        """A ``byte`` (IDL octet) field value: an int for rosbags, ``bytes`` of length 1 for
+        rclpy (which overrides this)."""
+        return int(value)
+
 
 class RosbagsTypes(MessageTypes):
     """Message classes of a rosbags typestore (default: ROS 2 Jazzy)."""
@@ -347,6 +352,66 @@ def tf_static_msg(types: MessageTypes, T_parent_child: np.ndarray, t_ns: int,
     stamped = types.cls("geometry_msgs/msg/TransformStamped")(
         header=_header(types, t_ns, parent), child_frame_id=child, transform=transform)
     return types.cls("tf2_msgs/msg/TFMessage")(transforms=[stamped])
+
+
+def path_msg(types: MessageTypes, t_ns: int, frame_id: str, poses: Sequence[Any]) -> Any:
+    """nav_msgs/Path of already built geometry_msgs/PoseStamped messages."""
+    return types.cls("nav_msgs/msg/Path")(header=_header(types, t_ns, frame_id), poses=list(poses))
+
+
+def path_from_msg(msg: Any) -> list[StampedPose]:
+    """nav_msgs/Path -> its poses, in order."""
+    return [posestamped_to_pose(pose) for pose in msg.poses]
+
+
+# --------------------------------------------------------------------------- clock
+
+
+def clock_msg(types: MessageTypes, t_ns: int) -> Any:
+    """rosgraph_msgs/Clock at ``t_ns`` (what a player publishes on /clock)."""
+    sec, nanosec = ns_to_stamp_fields(t_ns)
+    return types.cls("rosgraph_msgs/msg/Clock")(
+        clock=types.cls("builtin_interfaces/msg/Time")(sec=sec, nanosec=nanosec))
+
+
+# --------------------------------------------------------------------------- diagnostics
+
+DIAGNOSTIC_OK, DIAGNOSTIC_WARN, DIAGNOSTIC_ERROR, DIAGNOSTIC_STALE = 0, 1, 2, 3
+
+
+class DiagnosticReport(NamedTuple):
+    """One diagnostic_msgs/DiagnosticStatus as plain data; ``level`` is 0 OK, 1 WARN,
+    2 ERROR, 3 STALE; ``values`` are (key, value) pairs of strings."""
+
+    level: int
+    name: str
+    message: str
+    hardware_id: str
+    values: list[tuple[str, str]]
+
+
+def diagnostic_array_msg(types: MessageTypes, t_ns: int,
+                         reports: Sequence[DiagnosticReport]) -> Any:
+    """diagnostic_msgs/DiagnosticArray of the reports, stamped ``t_ns``."""
+    key_value = types.cls("diagnostic_msgs/msg/KeyValue")
+    status = types.cls("diagnostic_msgs/msg/DiagnosticStatus")
+    return types.cls("diagnostic_msgs/msg/DiagnosticArray")(
+        header=_header(types, t_ns, ""),
+        status=[status(level=types.byte(r.level), name=r.name, message=r.message,
+                       hardware_id=r.hardware_id,
+                       values=[key_value(key=str(k), value=str(v)) for k, v in r.values])
+                for r in reports])
+
+
+def diagnostics_from_msg(msg: Any) -> list[DiagnosticReport]:
+    """diagnostic_msgs/DiagnosticArray -> reports (level as an int for both libraries)."""
+    out = []
+    for s in msg.status:
+        level = s.level
+        level = level[0] if isinstance(level, (bytes, bytearray)) else int(level)
+        out.append(DiagnosticReport(level, str(s.name), str(s.message), str(s.hardware_id),
+                                    [(str(kv.key), str(kv.value)) for kv in s.values]))
+    return out
 
 
 # --------------------------------------------------------------------------- camera info
