@@ -35,6 +35,9 @@ setup(
     entry_points={
         "console_scripts": [
             "vio-backend = vio_backend.cli:main",
+            # ROS 2 executables (need rclpy; installed to lib/vio_backend for ros2 run)
+            "vio_node = vio_backend.ros.node:main",
+            "vio_bag_player = vio_backend.ros.bag_player:main",
         ],
     },
 )

@@ -1,0 +1,70 @@
+"""Launch the VIO backend node, optionally with a bag played through the package's player.
+
+    ros2 launch vio_backend vio_backend.launch.py                        # live topics
+    ros2 launch vio_backend vio_backend.launch.py bag:=/path/to/bag      # play a bag
+    ros2 launch vio_backend vio_backend.launch.py config:=my.yaml backend:=fixed_lag \
+        namespace:=drone1 use_sim_time:=true
+
+Arguments: ``config`` (parameter file; default: the installed share/vio_backend/config/
+euroc.yaml), ``use_sim_time``, ``namespace``, ``backend`` (overrides the file's; empty keeps
+it), ``bag`` (a rosbag2 directory: starts vio_bag_player, which publishes /clock, and runs
+the node with use_sim_time true) and ``rate`` (playback speed).
+
+The parameter file is read here and handed to the node as parameters of the node itself,
+so its ``vio_backend: ros__parameters:`` block applies in any namespace (a file keyed by
+node name alone would not match a namespaced node).
+"""
+import os
+
+from ament_index_python.packages import get_package_share_directory
+from launch import LaunchDescription
+from launch.actions import DeclareLaunchArgument, OpaqueFunction
+from launch.substitutions import LaunchConfiguration
+from launch_ros.actions import Node
+
+from vio_backend.core.config import parameters_from_yaml
+
+TRUE = ("true", "1", "yes", "on")
+
+
+def _setup(context, *args, **kwargs):
+    config = LaunchConfiguration("config").perform(context)
+    namespace = LaunchConfiguration("namespace").perform(context)
+    backend = LaunchConfiguration("backend").perform(context)
+    bag = LaunchConfiguration("bag").perform(context)
+    rate = float(LaunchConfiguration("rate").perform(context))
+    use_sim_time = LaunchConfiguration("use_sim_time").perform(context).lower() in TRUE
+    with open(config) as handle:
+        parameters = parameters_from_yaml(handle.read())
+    if backend:
+        parameters["backend"] = backend
+    parameters["use_sim_time"] = use_sim_time or bool(bag)
+    actions = [Node(package="vio_backend", executable="vio_node", name="vio_backend",
+                    namespace=namespace, parameters=[parameters], output="screen",
+                    emulate_tty=True)]
+    if bag:
+        actions.append(Node(package="vio_backend", executable="vio_bag_player",
+                            name="vio_bag_player", namespace=namespace,
+                            parameters=[{"bag": os.path.abspath(bag), "rate": rate}],
+                            output="screen", emulate_tty=True))
+    return actions
+
+
+def generate_launch_description():
+    default_config = os.path.join(get_package_share_directory("vio_backend"), "config",
+                                  "euroc.yaml")
+    return LaunchDescription([
+        DeclareLaunchArgument("config", default_value=default_config,
+                              description="ROS 2 parameter file with a 'vio_backend:' block"),
+        DeclareLaunchArgument("use_sim_time", default_value="false",
+                              description="Follow /clock (true whenever a bag is played)"),
+        DeclareLaunchArgument("namespace", default_value="",
+                              description="Namespace of the node (and of the played topics)"),
+        DeclareLaunchArgument("backend", default_value="",
+                              description="isam2 or fixed_lag; empty keeps the file's value"),
+        DeclareLaunchArgument("bag", default_value="",
+                              description="rosbag2 directory to play with vio_bag_player"),
+        DeclareLaunchArgument("rate", default_value="1.0",
+                              description="Bag playback speed (1.0 = real time)"),
+        OpaqueFunction(function=_setup),
+    ])

@@ -1,0 +1,85 @@
+"""The ROS 2 packaging, checked without ROS: executables, launch file, package.xml, and
+the rule that only vio_backend/ros imports rclpy."""
+from __future__ import annotations
+
+import ast
+import importlib.util
+import xml.etree.ElementTree as ET
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+PACKAGE = REPO / "vio_backend"
+ROS_IMPORTS = ("rclpy", "launch", "launch_ros", "launch_testing", "rcl_interfaces",
+               "sensor_msgs", "nav_msgs", "std_srvs", "tf2_msgs", "diagnostic_msgs")
+
+
+def imported_modules(path: Path) -> set[str]:
+    tree = ast.parse(path.read_text(), filename=str(path))
+    names = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            names.update(alias.name.split(".")[0] for alias in node.names)
+        elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+            names.add(node.module.split(".")[0])
+    return names
+
+
+def test_only_the_ros_shell_imports_ros_packages():
+    rclpy_modules = {"node.py", "bag_player.py"}
+    for path in PACKAGE.rglob("*.py"):
+        ros = imported_modules(path) & set(ROS_IMPORTS)
+        inside_shell = path.parent.name == "ros" and path.name in rclpy_modules
+        assert inside_shell or not ros, f"{path.relative_to(REPO)} imports {sorted(ros)}"
+    for name in rclpy_modules:
+        assert "rclpy" in imported_modules(PACKAGE / "ros" / name)
+
+
+def test_console_scripts_point_at_functions_that_exist():
+    tree = ast.parse((REPO / "setup.py").read_text())
+    scripts = [elt.value for node in ast.walk(tree) if isinstance(node, ast.Dict)
+               for key, value in zip(node.keys, node.values)
+               if isinstance(key, ast.Constant) and key.value == "console_scripts"
+               for elt in value.elts]
+    entries = dict(s.replace(" ", "").split("=") for s in scripts)
+    assert {"vio-backend", "vio_node", "vio_bag_player"} <= set(entries)
+    for target in entries.values():
+        module, function = target.split(":")
+        spec = importlib.util.find_spec(module)
+        assert spec is not None, module
+        tree = ast.parse(Path(spec.origin).read_text())
+        assert function in {n.name for n in tree.body if isinstance(n, ast.FunctionDef)}
+    setup_cfg = (REPO / "setup.cfg").read_text()
+    assert "install_scripts=$base/lib/vio_backend" in setup_cfg  # where ros2 run looks
+
+
+def test_launch_file_arguments():
+    path = REPO / "launch" / "vio_backend.launch.py"
+    tree = ast.parse(path.read_text())
+    declared = {node.args[0].value for node in ast.walk(tree)
+                if isinstance(node, ast.Call) and getattr(node.func, "id", "") ==
+                "DeclareLaunchArgument"}
+    assert {"config", "use_sim_time", "namespace", "backend", "bag", "rate"} <= declared
+    assert "get_package_share_directory" in path.read_text()
+    assert "generate_launch_description" in {n.name for n in tree.body
+                                             if isinstance(n, ast.FunctionDef)}
+
+
+def test_package_xml_declares_what_colcon_test_needs():
+    root = ET.parse(REPO / "package.xml").getroot()
+    assert root.get("format") == "3"
+    tags = {(child.tag, child.text) for child in root}
+    for dep in ("python3-pytest", "launch_testing", "launch_testing_ros"):
+        assert ("test_depend", dep) in tags
+    for dep in ("rclpy", "ament_index_python", "launch", "launch_ros", "std_srvs",
+                "diagnostic_msgs", "nav_msgs", "sensor_msgs", "tf2_msgs", "rosgraph_msgs",
+                "rcl_interfaces", "builtin_interfaces"):
+        assert ("exec_depend", dep) in tags, dep
+    assert root.find("export/build_type").text == "ament_python"
+    email = root.find("maintainer").get("email")
+    assert "." in email.split("@")[1]  # colcon misreads the package otherwise
+
+
+def test_launch_files_and_configs_are_installed():
+    setup = (REPO / "setup.py").read_text()
+    assert 'glob("launch/*.launch.py")' in setup and 'glob("config/*.yaml")' in setup
+    assert (REPO / "resource" / "vio_backend").exists()
