@@ -184,3 +184,25 @@ def test_fixed_lag_accuracy_is_within_25_percent_of_isam2(fixed_lag_run):
                recording.groundtruth).rmse_m
     assert fixed <= 1.25 * full
     assert fixed < 0.05
+
+
+def _yaw_sd_ratio(overrides, duration=20.0):
+    """min / start of the published yaw σ on a run whose gauge prior leaves yaw at
+    0.05 rad: no measurement observes yaw, so any decrease is spurious information."""
+    cfg = Config({"init.yaw_position_sigma": 0.05, **overrides})
+    recording = synthetic_recording(cfg, TrackParams(), seed=3, duration_s=duration)
+    estimator = Estimator(cfg)
+    outputs = feed.run(estimator, recording)
+    assert estimator.stats.solver_failures == 0
+    yaw = np.sqrt([pose_cov_gtsam_to_ros(o.estimate.pose_cov, o.estimate.R_WB)[5, 5]
+                   for o in outputs])
+    return yaw.min() / yaw[0]
+
+
+def test_relinearizing_the_prior_creates_yaw_information_fej_does_not():
+    fej = _yaw_sd_ratio({"backend": "fixed_lag"})
+    ablation = _yaw_sd_ratio({"backend": "fixed_lag", "fixed_lag.fej": False})
+    full = _yaw_sd_ratio({"backend": "isam2"})
+    assert full > 0.99  # full smoothing relinearizes everything at one point: consistent
+    assert fej > 0.8  # the frozen prior: little spurious information
+    assert ablation < 0.3  # the relinearized prior: yaw looks observed
