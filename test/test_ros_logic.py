@@ -307,3 +307,11 @@ def test_raw_pixel_tracks_through_the_node(messages):
     plain = [o for _, _, p in feed(plain_logic, segment) for o in p.odometry]
     assert [m.stamp_to_ns(o.header.stamp) for o in raw] == \
         [m.stamp_to_ns(o.header.stamp) for o in plain]
+
+
+def test_window_size_is_the_fixed_lag_window(messages):
+    logic, _, _ = fresh(backend="fixed_lag")
+    feed(logic, messages)
+    values = dict(logic.report().values)
+    assert values["backend"] == "fixed_lag"
+    assert 0 < int(values["window_size"]) < int(values["keyframes"])
