@@ -62,7 +62,7 @@ def main() -> int:
     rows = []
     print("| minute | keyframes | update p50 [ms] | p99 [ms] | RSS [MB] |")
     print("|---|---|---|---|---|")
-    for m in sorted(per_minute):
+    for m in sorted(k for k in per_minute if k < args.minutes):  # whole minutes only
         v = per_minute[m]
         rows.append({"minute": m + 1, "keyframes": len(v), "p50_ms": float(np.median(v)),
                      "p99_ms": float(np.percentile(v, 99)), "rss_mb": memory.get(m)})
