@@ -14,6 +14,8 @@ vio_backend:
       gravity: 9.81
       rate_hz: 200.0
       max_gap_s: 0.05
+      gap_acc_sigma: 2.0
+      gap_gyro_sigma: 0.5
     camera:
       T_BC:
       - 0.0148655429818

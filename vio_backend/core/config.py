@@ -72,8 +72,13 @@ PARAMETERS: tuple[ParamSpec, ...] = (
        min=9.0, max=10.5),
     _p("imu.rate_hz", 200.0, "Nominal IMU rate [Hz], used to size buffers and detect gaps.",
        min=1.0, max=10000.0),
-    _p("imu.max_gap_s", 0.05, "IMU gaps longer than this are reported (and bridged by the "
-       "integration, which is honest about the time elapsed).", min=0.0),
+    _p("imu.max_gap_s", 0.05, "An IMU gap longer than this restarts the graph from the "
+       "IMU-propagated state, its covariance grown by the gap (see imu.gap_*_sigma).",
+       min=0.0),
+    _p("imu.gap_acc_sigma", 2.0, "Unknown acceleration assumed during an IMU gap [m/s^2].",
+       min=0.0),
+    _p("imu.gap_gyro_sigma", 0.5, "Unknown rotation rate assumed during an IMU gap [rad/s].",
+       min=0.0),
     # --- Camera (cam0) ---
     _p("camera.T_BC", list(EUROC_T_BC), "Camera pose in the body frame: 4x4 row-major, maps "
        "camera points into the body frame (EuRoC cam0 T_BS).", length=16),

@@ -49,8 +49,8 @@ RECOVERY_INFLATION = 3.0
 # The upper bounds keep the restarted system well conditioned next to the tight bias
 # random walk: absolute position and yaw are unobservable anyway.
 RECOVERY_POSE_SIGMAS = (np.r_[np.full(3, 1e-3), np.full(3, 1e-2)],
-                        np.r_[np.full(3, 0.2), np.full(3, 1.0)])
-RECOVERY_VELOCITY_SIGMAS = (np.full(3, 0.01), np.full(3, 1.0))
+                        np.r_[np.full(3, 0.05), np.full(3, 0.1)])
+RECOVERY_VELOCITY_SIGMAS = (np.full(3, 0.01), np.full(3, 0.3))
 RECOVERY_BIAS_INFLATION = 2.0
 
 
@@ -62,8 +62,10 @@ class EstimatorStats:
     frames: int = 0
     frames_waiting_for_imu: int = 0
     frames_without_features: int = 0
+    frames_in_imu_gaps: int = 0
     solver_failures: int = 0
     divergences: int = 0
+    imu_gaps: int = 0
     resets: int = 0
     outliers_rejected: int = 0
     zero_velocity_updates: int = 0
@@ -187,6 +189,9 @@ class Estimator:
     def _process(self, frame: FeatureFrame) -> KeyframeOutput | None:
         if self._last is None:
             return self._try_initialize(frame)
+        if self.imu.spacing_at(frame.t_ns) > self.cfg["imu.max_gap_s"] * 1e9:
+            self.stats.frames_in_imu_gaps += 1
+            return None  # no IMU around this image: the first image after the gap restarts
         decision = self.policy.decide(frame)
         if not decision.is_keyframe:
             return None
@@ -266,6 +271,9 @@ class Estimator:
             return self._recover(frame, self.stats.last_error or "no graph", start)
         k = self._next_index
         ts, acc, gyro = self.imu.window(last.t_ns, frame.t_ns)
+        gap_s = float(np.diff(ts).max()) * 1e-9
+        if gap_s > self.cfg["imu.max_gap_s"]:
+            return self._recover(frame, f"an IMU gap of {gap_s:.2f} s", start, gap_s)
         pim = preintegrate(self.pim_params, last.bias, ts, acc, gyro)
         predicted = pim.predict(gtsam.NavState(last.pose, last.velocity), last.bias)
         factors = gtsam.NonlinearFactorGraph()
@@ -511,16 +519,22 @@ class Estimator:
                 return True
         return False
 
-    def _recover(self, frame: FeatureFrame, why: str, start: float) -> KeyframeOutput | None:
+    def _recover(self, frame: FeatureFrame, why: str, start: float,
+                 gap_s: float = 0.0) -> KeyframeOutput | None:
         """Rebuild the graph at ``frame`` from the last good state, propagated by the IMU.
 
         The new graph starts with priors at that state, their covariance the good state's
         marginal inflated (and bounded, so repeated failures cannot compound). Tracks start
         afresh: their old observations refer to keyframes of the old graph. If even the
         rebuilt graph cannot be solved, the propagated state is kept and the next keyframe
-        tries again, so the estimate is never dropped.
+        tries again, so the estimate is never dropped. An IMU gap of ``gap_s`` seconds
+        comes here too: the motion during the gap is unknown, so the covariance also grows
+        by what ``imu.gap_acc_sigma`` and ``imu.gap_gyro_sigma`` allow over it.
         """
-        if why.startswith("divergence"):
+        if gap_s > 0.0:
+            self.stats.imu_gaps += 1
+            good = self._last
+        elif why.startswith("divergence"):
             self.stats.divergences += 1
             good = self._previous or self._last
         else:
@@ -535,9 +549,15 @@ class Estimator:
             pim = preintegrate(self.pim_params, good.bias, ts, acc, gyro)
             nav = pim.predict(gtsam.NavState(good.pose, good.velocity), good.bias)
             pose, velocity = nav.pose(), np.asarray(nav.velocity())
+        pose_cov, vel_cov = good.pose_cov, good.vel_cov
+        if gap_s > 0.0:
+            acc_sigma, gyro_sigma = self.cfg["imu.gap_acc_sigma"], self.cfg["imu.gap_gyro_sigma"]
+            pose_cov = pose_cov + np.diag(np.r_[np.full(3, (gyro_sigma * gap_s) ** 2),
+                                                np.full(3, (0.5 * acc_sigma * gap_s**2) ** 2)])
+            vel_cov = vel_cov + (acc_sigma * gap_s) ** 2 * np.eye(3)
         state = _Last(frame.t_ns, pose, velocity, good.bias,
-                      _bounded(good.pose_cov, RECOVERY_POSE_SIGMAS),
-                      _bounded(good.vel_cov, RECOVERY_VELOCITY_SIGMAS), good.index)
+                      _bounded(pose_cov, RECOVERY_POSE_SIGMAS),
+                      _bounded(vel_cov, RECOVERY_VELOCITY_SIGMAS), good.index)
         bias_sigmas = RECOVERY_BIAS_INFLATION * np.r_[
             np.full(3, self.cfg["init.acc_bias_sigma"]), np.full(3, self.cfg["init.gyro_bias_sigma"])]
         self.tracks.clear()
@@ -548,8 +568,11 @@ class Estimator:
             self._backend = self._backend_factory(self.cfg)
             output = self._start_graph(state, bias_sigmas, frame, start, reason)
         except SolverError as exc:
+            # keep the propagated state, but the solved marginal: the next try inflates
+            # from it again instead of compounding
             self._backend = None
-            self._last = state
+            self._last = _Last(state.t_ns, state.pose, state.velocity, state.bias,
+                               good.pose_cov, good.vel_cov, state.index)
             self.stats.last_error = f"{why}; rebuilding failed too: {exc}"
             output = None
         self.state, self.reason = TrackingState.RECOVERING, reason

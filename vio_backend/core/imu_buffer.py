@@ -95,6 +95,16 @@ class ImuBuffer:
         gyro = (1 - s) * self._gyro[i - 1] + s * self._gyro[i]
         return acc, gyro
 
+    def spacing_at(self, t_ns: int) -> int:
+        """Time between the two real samples around ``t_ns`` (0 if it is a sample's stamp):
+        a large value means ``t_ns`` falls in a gap of the IMU stream."""
+        i = bisect.bisect_left(self._t, t_ns)
+        if i < len(self._t) and self._t[i] == t_ns:
+            return 0
+        if i == 0 or i == len(self._t):
+            return 0
+        return self._t[i] - self._t[i - 1]
+
     def window(self, t0_ns: int, t1_ns: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Samples of [t0, t1] as arrays (t_ns, acc, gyro), with interpolated samples at both
         ends so the first stamp is exactly t0 and the last exactly t1."""
