@@ -19,7 +19,7 @@ from vio_backend.io import messages as m
 from vio_backend.io.bag import read_messages
 from vio_backend.io.inputs import InputAdapter
 from vio_backend.ros.logic import (DIAGNOSTIC_NAME, IMU_SILENCE_WARN_S, ImuGapCounter,
-                                   NodeLogic, window_size)
+                                   NodeLogic)
 
 REPO = Path(__file__).resolve().parents[1]
 BUNDLED = REPO / "bags" / "mh01_features"
@@ -151,7 +151,7 @@ def test_diagnostics_content(run):
     assert int(values["keyframes"]) == est.stats.keyframes
     assert int(values["tracked_features"]) == est.stats.tracks_in_graph
     assert 0 < int(values["window_size"]) <= est.stats.keyframes
-    assert int(values["window_size"]) == window_size(est)
+    assert int(values["window_size"]) == est.window_size
     assert float(values["last_solve_ms"]) > 0
     assert int(values["imu_messages"]) == sum(1 for r in record if r[0] == "/imu0")
     assert values["imu_samples_missing"] == "0" and values["time_jumps"] == "0"

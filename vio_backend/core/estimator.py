@@ -176,6 +176,15 @@ class Estimator:
     def latest(self) -> _Last | None:
         return self._last
 
+    @property
+    def window_size(self) -> int:
+        """Keyframe states in the smoother: all since the last start for iSAM2, the window
+        for the fixed-lag backend."""
+        if self._backend is None:
+            return 0
+        return sum(1 for key in self._backend.estimate.keys()
+                   if gtsam.Symbol(key).chr() == ord("x"))
+
     # ------------------------------------------------------------------ processing
     def _drain(self) -> list[KeyframeOutput]:
         out: list[KeyframeOutput] = []

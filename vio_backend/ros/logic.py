@@ -20,7 +20,6 @@ from collections import deque
 from dataclasses import dataclass, field
 from typing import Any, Callable
 
-import gtsam
 import numpy as np
 
 from ..core.config import Config, ConfigError
@@ -102,19 +101,6 @@ class Publications:
     imu_odometry: Any | None = None
     tf: Any | None = None
     path: Any | None = None
-
-
-def window_size(estimator: Estimator) -> int:
-    """Keyframe states in the smoother (all since the last start for iSAM2, the window for
-    a fixed-lag smoother): the pose keys of the backend's current estimate."""
-    backend = getattr(estimator, "_backend", None)
-    if backend is None:
-        return 0
-    try:
-        keys = backend.estimate.keys()
-        return sum(1 for key in keys if gtsam.Symbol(key).chr() == ord("x"))
-    except (AttributeError, RuntimeError, TypeError):
-        return 0
 
 
 class NodeLogic:
@@ -288,7 +274,7 @@ class NodeLogic:
             ("reason", est.reason),
             ("backend", self.cfg["backend"]),
             ("keyframes", stats.keyframes),
-            ("window_size", window_size(est)),
+            ("window_size", est.window_size),
             ("tracked_features", stats.tracks_in_graph),
             ("last_solve_ms", f"{stats.last_solve_ms:.1f}"),
             ("last_update_ms", f"{last.update_ms:.1f}" if last else "n/a"),
