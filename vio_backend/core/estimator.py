@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import time
 from collections import deque
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Callable
 
 import gtsam
@@ -84,7 +84,8 @@ class KeyframeOutput:
     solve_ms: float
     tracks_in_graph: int
     features: int
-    reason: str
+    reason: str  # why this image became a keyframe, or what the estimator recovered from
+    state: TrackingState = TrackingState.TRACKING  # the estimator's state after it
 
 
 Backend = Isam2Backend
@@ -469,7 +470,7 @@ class Estimator:
         nav = self.nav_estimate()
         self.propagator.reset(nav, joint)
         return KeyframeOutput(nav, (time.perf_counter() - start) * 1e3, solve_ms,
-                              self.stats.tracks_in_graph, features, reason)
+                              self.stats.tracks_in_graph, features, reason, self.state)
 
     def _update_state(self, k: int, t_ns: int) -> None:
         """TRACKING while vision constrains the newest state; LOST after a second without."""
@@ -586,7 +587,7 @@ class Estimator:
             output = None
         self.state, self.reason = TrackingState.RECOVERING, reason
         self.imu.consume_until(frame.t_ns)
-        return output
+        return None if output is None else replace(output, state=self.state)
 
 
 def _bounded(cov: np.ndarray, sigmas: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
