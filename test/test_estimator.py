@@ -1,5 +1,4 @@
 """The estimator on synthetic recordings with known truth (no bag, no messages)."""
-import gtsam
 import numpy as np
 import pytest
 

@@ -1,30 +1,19 @@
 """Accuracy and consistency metrics: hand-checked cases, invariances and one real trajectory."""
 from __future__ import annotations
 
-import os
-from dataclasses import dataclass
 from pathlib import Path
-from typing import Optional
 
 import numpy as np
 import pytest
+from shared_data import shared_data
 
 from vio_backend.core.geometry import quat_to_rot, rot_to_quat, so3_exp
 from vio_backend.eval.metrics import (ate, chi2_band, latency_stats, nees, pose_errors,
                                       posyaw_alignment, rpe)
 
-try:
-    from vio_backend.io.groundtruth import Trajectory
-except ImportError:  # the io module is written separately; the metrics only duck-type
-    @dataclass
-    class Trajectory:  # type: ignore[no-redef]
-        t_ns: np.ndarray
-        positions: np.ndarray
-        quats_xyzw: np.ndarray
-        velocities: Optional[np.ndarray] = None
+from vio_backend.io.groundtruth import Trajectory
 
-SHARED_DATA = Path(os.environ.get("VIO_SHARED_DATA",
-                                  Path(__file__).resolve().parents[2] / "shared" / "data"))
+SHARED_DATA = shared_data()
 T0_NS = 1_403_715_273_262_142_976  # EuRoC-like epoch stamps exercise the float conversion
 
 

@@ -6,7 +6,6 @@ import struct
 import subprocess
 import sys
 import textwrap
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Optional
 
@@ -16,15 +15,7 @@ import pytest
 from vio_backend.core.geometry import rot_to_quat, so3_exp
 from vio_backend.eval.plots import plot_errors_with_bounds, plot_trajectory
 
-try:
-    from vio_backend.io.groundtruth import Trajectory
-except ImportError:  # the io module is written separately; the plots only duck-type
-    @dataclass
-    class Trajectory:  # type: ignore[no-redef]
-        t_ns: np.ndarray
-        positions: np.ndarray
-        quats_xyzw: np.ndarray
-        velocities: Optional[np.ndarray] = None
+from vio_backend.io.groundtruth import Trajectory
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 

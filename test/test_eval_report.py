@@ -3,9 +3,8 @@ from __future__ import annotations
 
 import json
 import math
-from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Optional
+from typing import Any
 
 import numpy as np
 import pytest
@@ -15,15 +14,7 @@ from vio_backend.core.types import TrackingState
 from vio_backend.eval.metrics import ate
 from vio_backend.eval.report import build_metrics, format_summary, to_plain, write_metrics
 
-try:
-    from vio_backend.io.groundtruth import Trajectory
-except ImportError:  # the io module is written separately; the report only duck-types
-    @dataclass
-    class Trajectory:  # type: ignore[no-redef]
-        t_ns: np.ndarray
-        positions: np.ndarray
-        quats_xyzw: np.ndarray
-        velocities: Optional[np.ndarray] = None
+from vio_backend.io.groundtruth import Trajectory
 
 
 def wobbly_loop(n: int = 600, noise: float = 0.0, seed: int = 0) -> Trajectory:
