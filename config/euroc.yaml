@@ -73,7 +73,7 @@ vio_backend:
       min_features: 10
       min_tracked_ratio: 0.6
     tracks:
-      max_features: 80
+      max_features: 100
       min_observations: 3
       min_parallax_deg: 1.0
       max_observations: 60

@@ -130,7 +130,7 @@ PARAMETERS: tuple[ParamSpec, ...] = (
     _p("keyframe.min_tracked_ratio", 0.6, "A keyframe is taken when fewer than this fraction of "
        "the last keyframe's tracks are still seen.", min=0.0, max=1.0),
     # --- Feature tracks and smart factors ---
-    _p("tracks.max_features", 80, "Tracks used per keyframe (the longest-lived first); the cost "
+    _p("tracks.max_features", 100, "Tracks used per keyframe (the longest-lived first); the cost "
        "of a solve grows with it.", min=1, max=2000),
     _p("tracks.min_observations", 3, "Keyframe observations a track needs to join the graph.",
        min=2, max=100),
