@@ -11,7 +11,7 @@ from rosbags.typesys import Stores, get_typestore
 
 from vio_backend.core.types import FeatureFrame, ImuSample
 from vio_backend.io import messages as m
-from vio_backend.io.bag import BagError, BagWriter, bag_summary, read_messages
+from vio_backend.io.bag import BagError, BagWriter, bag_summary, read_logged, read_messages
 
 T0 = 1_700_000_000 * 10**9
 IMU_DT = 5_000_000
@@ -74,6 +74,32 @@ def test_messages_come_in_header_stamp_order(tmp_path: Path) -> None:
     # With a lookahead shorter than the latency, order is not promised, nothing is lost.
     short = list(read_messages(bag_path, ["/imu0", "/cam0/features"], lookahead_ns=10_000_000))
     assert len(short) == len(out)
+
+
+def test_arrival_order_is_log_order(tmp_path: Path) -> None:
+    bag_path = tmp_path / "late_features"
+    write_bag(bag_path, n_imu=40, feature_latency_ns=42_000_000)
+    out = list(read_messages(bag_path, ["/imu0", "/cam0/features"], arrival_order=True))
+    logged = [x.log_ns for x in read_logged(bag_path, ["/imu0", "/cam0/features"])]
+    assert logged == sorted(logged) and len(out) == len(logged) == 44
+    first = next(i for i, x in enumerate(out) if x.topic == "/cam0/features")
+    assert out[first].t_ns == T0 and out[first - 1].t_ns == T0 + 8 * IMU_DT
+
+
+def test_a_jump_back_in_time_does_not_interleave_the_passes(tmp_path: Path) -> None:
+    """A looped recording (stamps start over, log time goes on): the reader yields all of
+    the first pass, then the second, still restoring stamp order within each."""
+    bag_path = tmp_path / "looped"
+    n = 400
+    with BagWriter(bag_path) as bag:
+        bag.add_topic("/imu0", IMU)
+        for k in range(2 * n):
+            t = T0 + (k % n) * IMU_DT
+            late = 20_000_000 if k % 7 == 3 else 0  # a few samples delivered 20 ms late
+            bag.write("/imu0", T0 + k * IMU_DT + late, m.imu_to_msg(bag.types, imu(t)))
+    stamps = [x.t_ns for x in read_messages(bag_path, ["/imu0"])]
+    expected = [T0 + k * IMU_DT for k in range(n)]
+    assert stamps == expected + expected
 
 
 def test_messages_without_header_use_log_time(tmp_path: Path) -> None:

@@ -5,6 +5,7 @@ Readers yield messages in header-stamp order, which is what an estimator needs a
 bag's log (receive) time is not: a feature tracker publishes an image's tracks tens of
 milliseconds after the IMU samples of the same instant. A bounded reorder buffer (a heap
 holding ``lookahead_ns`` of log time) restores stamp order with bounded memory on long bags.
+Arrival (log) order is available too, for tests of what a live host receives.
 
 Every failure (missing path, not a bag, corrupt or truncated storage, absent topics, wrong
 types) becomes a :class:`BagError` with a one-line reason naming the file or topic. A
@@ -43,6 +44,16 @@ class BagError(Exception):
 class BagMessage(NamedTuple):
     topic: str
     msgtype: str
+    t_ns: int      # header stamp, or log time for messages without a header
+    msg: Any
+
+
+class LoggedMessage(NamedTuple):
+    """A message as the storage holds it: with its log (write) time and its stamp."""
+
+    topic: str
+    msgtype: str
+    log_ns: int
     t_ns: int      # header stamp, or log time for messages without a header
     msg: Any
 
@@ -119,16 +130,12 @@ def _stamp(msg: Any, log_ns: int) -> int:
     return log_ns if stamp is None else stamp_to_ns(stamp)
 
 
-def read_messages(path: str | Path, topics: Mapping[str, str | None] | Iterable[str],
-                  lookahead_ns: int = DEFAULT_LOOKAHEAD_NS) -> Iterator[BagMessage]:
-    """Deserialized messages of ``topics`` in header-stamp order.
+def read_logged(path: str | Path,
+                topics: Mapping[str, str | None] | Iterable[str]) -> Iterator[LoggedMessage]:
+    """Deserialized messages of ``topics`` in the storage's log-time (arrival) order.
 
-    ``topics`` is a list of names, or a mapping name -> expected type (e.g.
-    ``{'/imu0': 'sensor_msgs/msg/Imu'}``; None accepts any type). Topics absent from the
-    bag are skipped, but at least one must be present. Stamp order is exact for messages
-    logged at most ``lookahead_ns`` after their stamp; a message logged later than that is
-    yielded as soon as it is read, out of order, so consumers should still check time.
-    Ties keep log order.
+    ``topics`` as for :func:`read_messages`, with the same refusals. A failure part-way is
+    raised after every message read before it has been yielded.
     """
     expected = dict(topics) if isinstance(topics, Mapping) else {t: None for t in topics}
     path = Path(path)
@@ -143,31 +150,70 @@ def read_messages(path: str | Path, topics: Mapping[str, str | None] | Iterable[
             if want is not None and connection.msgtype != want:
                 raise BagError(f"{path}: topic {connection.topic} has type "
                                f"{connection.msgtype}, expected {want}")
-        heap: list[tuple[int, int, BagMessage]] = []
         raw = reader.messages(connections=connections)
         count = 0
-        error: BagError | None = None
         while True:
             try:
                 item = next(raw, None)
                 if item is None:
-                    break
+                    return
                 connection, log_ns, data = item
                 msg = reader.deserialize(data, connection.msgtype)
             except Exception as exc:  # noqa: BLE001 - see open_bag: the storage is corrupt
-                error = BagError(f"{path}: unreadable after {count} messages "
-                                 f"({_one_line(exc)})")
-                break
+                raise BagError(f"{path}: unreadable after {count} messages "
+                               f"({_one_line(exc)})") from None
             count += 1
-            stamp = _stamp(msg, log_ns)
-            heapq.heappush(heap, (stamp, count,
-                                  BagMessage(connection.topic, connection.msgtype, stamp, msg)))
-            while heap and heap[0][0] <= log_ns - lookahead_ns:
+            yield LoggedMessage(connection.topic, connection.msgtype, log_ns,
+                                _stamp(msg, log_ns), msg)
+
+
+def read_messages(path: str | Path, topics: Mapping[str, str | None] | Iterable[str],
+                  lookahead_ns: int = DEFAULT_LOOKAHEAD_NS,
+                  arrival_order: bool = False) -> Iterator[BagMessage]:
+    """Deserialized messages of ``topics`` in header-stamp order.
+
+    ``topics`` is a list of names, or a mapping name -> expected type (e.g.
+    ``{'/imu0': 'sensor_msgs/msg/Imu'}``; None accepts any type). Topics absent from the
+    bag are skipped, but at least one must be present. Stamp order is exact for messages
+    logged at most ``lookahead_ns`` after their stamp; a message logged later than that is
+    yielded as soon as it is read, out of order, so consumers should still check time.
+    Ties keep log order. A stamp more than ``lookahead_ns`` behind the newest one read is a
+    jump back in time (a looped recording), not a late message: everything buffered before
+    it is yielded first, so the two passes never interleave.
+
+    ``arrival_order=True`` yields the messages in log order instead, unsorted, as a live
+    subscriber would have received them.
+    """
+    logged = read_logged(path, topics)
+    if arrival_order:
+        for item in logged:
+            yield BagMessage(item.topic, item.msgtype, item.t_ns, item.msg)
+        return
+    heap: list[tuple[int, int, BagMessage]] = []
+    count = 0
+    newest: int | None = None
+    # Stamps after a jump are compared with log time shifted by the jumps so far, so the
+    # buffer keeps reordering within the later pass instead of letting everything through.
+    shift = 0
+    try:
+        for item in logged:
+            count += 1
+            if newest is not None and item.t_ns < newest - lookahead_ns:
+                while heap:
+                    yield heapq.heappop(heap)[2]
+                shift += newest - item.t_ns
+                newest = None
+            newest = item.t_ns if newest is None else max(newest, item.t_ns)
+            heapq.heappush(heap, (item.t_ns, count,
+                                  BagMessage(item.topic, item.msgtype, item.t_ns, item.msg)))
+            while heap and heap[0][0] + shift <= item.log_ns - lookahead_ns:
                 yield heapq.heappop(heap)[2]
+    except BagError:
         while heap:
             yield heapq.heappop(heap)[2]
-        if error is not None:
-            raise error
+        raise
+    while heap:
+        yield heapq.heappop(heap)[2]
 
 
 def bag_summary(path: str | Path) -> BagSummary:
