@@ -1,9 +1,10 @@
 """Compose EuRoC-style recordings (DESIGN §4) and write them as bags.
 
-Two sources: an EuRoC ASL folder (real IMU and ground truth, synthesized feature tracks on
-a landmark hall around the flown trajectory) or a synthetic trajectory (everything
-synthesized, exactly consistent). Both become a :class:`Recording`, which
-:func:`write_recording` turns into a rosbag2 with
+Three sources: an EuRoC ASL folder (real IMU and ground truth, synthesized feature tracks
+on a landmark hall around the flown trajectory), a synthetic trajectory (everything
+synthesized, exactly consistent), or an existing EuRoC-style bag (:func:`bag_stream`, a
+cut of it, to be rewritten with faults). The first two become a :class:`Recording`, whose
+messages (:func:`recording_messages`) :func:`write_stream` turns into a rosbag2 with
 
 - ``/imu0`` sensor_msgs/Imu (frame ``imu0``), ``/cam0/features`` sensor_msgs/PointCloud and
   ``/cam0/camera_info`` (frame ``cam0``) at every image,
@@ -18,7 +19,7 @@ from __future__ import annotations
 import heapq
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any, Iterable, Iterator, Mapping, NamedTuple
 
 import numpy as np
 
@@ -27,7 +28,8 @@ from ..core.geometry import rot_to_quat
 from ..core.types import ImuSample
 from ..io import euroc
 from ..io import messages as msgs
-from ..io.bag import BagWriter
+from ..io.bag import BagError, BagWriter, bag_summary, read_logged
+from ..io.messages import RosbagsTypes
 from ..io.groundtruth import Trajectory
 from .features import SyntheticFrame, TrackParams, synthesize_tracks
 from .imu import DEFAULT_ACC_BIAS, DEFAULT_GYRO_BIAS, ImuNoise, synthesize_imu
@@ -130,9 +132,22 @@ def synthetic_recording(cfg: Any, params: TrackParams, seed: int, duration_s: fl
     return Recording(imu.t_ns, imu.gyro, imu.acc, gt, frames, landmarks)
 
 
-def _messages(recording: Recording, types: msgs.MessageTypes,
-              camera: CameraModel) -> Iterator[tuple[int, int, str, Any]]:
-    """(log time, tie rank, topic, message) of every timed topic, merged in time order."""
+class StreamMessage(NamedTuple):
+    """One message of a bag being composed: its topic, log (write) time and the message.
+
+    A stream is a list of these in log-time order; faults (``faults.py``) transform it
+    before it is written."""
+
+    topic: str
+    log_ns: int
+    msg: Any
+
+
+def recording_messages(recording: Recording, cfg: Any,
+                       types: msgs.MessageTypes) -> list[StreamMessage]:
+    """Every message of the recording in log-time order (log time = stamp): /tf_static
+    first, then the timed topics merged (an image after the IMU sample of its stamp)."""
+    camera = CameraModel.from_config(cfg)
 
     def imu() -> Iterator[tuple[int, int, str, Any]]:
         for t, g, a in zip(recording.imu_t_ns, recording.imu_gyro, recording.imu_acc):
@@ -150,19 +165,55 @@ def _messages(recording: Recording, types: msgs.MessageTypes,
         for t, p, q in zip(gt.t_ns, gt.positions, gt.quats_xyzw):
             yield int(t), 3, "/groundtruth", msgs.pose_stamped_msg(types, int(t), p, q)
 
-    return heapq.merge(imu(), images(), groundtruth(), key=lambda item: item[:2])
+    first = int(min(recording.imu_t_ns[0], recording.groundtruth.t_ns[0],
+                    recording.frames[0].t_ns if recording.frames else recording.imu_t_ns[0]))
+    stream = [StreamMessage("/tf_static", first, msgs.tf_static_msg(types, cfg.T_BC, first))]
+    stream += [StreamMessage(topic, t, message) for t, _, topic, message
+               in heapq.merge(imu(), images(), groundtruth(), key=lambda item: item[:2])]
+    return stream
 
 
-def write_recording(out: str | Path, recording: Recording, cfg: Any,
-                    storage: str = "mcap") -> dict[str, int]:
-    """Write the bag; returns the message count per topic."""
-    camera = CameraModel.from_config(cfg)
+def bag_stream(path: str | Path, start_offset_s: float = 0.0,
+               duration_s: float | None = None) -> tuple[dict[str, str], list[StreamMessage]]:
+    """The EuRoC-style topics of an existing bag (those of :data:`TOPICS` it has, with
+    their types) and its messages in log order, cut to ``duration_s`` from
+    ``start_offset_s`` after its first message (default: to the end).
+
+    Latched /tf_static messages from before the cut are kept, logged at the cut's start:
+    a player delivers them to late subscribers, and without the extrinsic the cut would
+    not be the same recording. Raises BagError for an unreadable bag, ValueError for a cut
+    outside it.
+    """
+    summary = bag_summary(path)
+    topics = {name: info.msgtype for name, info in summary.topics.items() if name in TOPICS}
+    if not topics:
+        raise BagError(f"{path}: none of the topics {', '.join(TOPICS)} is in the bag")
+    start = summary.start_ns + round(start_offset_s * NS_PER_S)
+    end = None if duration_s is None else start + round(duration_s * NS_PER_S)
+    if start > summary.end_ns:
+        raise ValueError(f"{path}: --start-offset {start_offset_s:g} s is past the bag's end "
+                         f"({summary.duration_s:.1f} s)")
+    stream: list[StreamMessage] = []
+    for item in read_logged(path, {name: TOPICS[name] for name in topics}):
+        if end is not None and item.log_ns > end:
+            break
+        if item.log_ns >= start:
+            stream.append(StreamMessage(item.topic, item.log_ns, item.msg))
+        elif item.topic == "/tf_static":
+            stream.append(StreamMessage(item.topic, start, item.msg))
+    if not any(item.log_ns > start for item in stream):
+        raise ValueError(f"{path}: no messages in the cut from {start_offset_s:g} s")
+    return topics, stream
+
+
+def write_stream(out: str | Path, stream: Iterable[StreamMessage],
+                 topics: Mapping[str, str] = TOPICS, storage: str = "mcap") -> dict[str, int]:
+    """Write ``stream`` as a bag declaring ``topics`` (name -> type; /tf_static latched);
+    returns the message count per topic."""
     with BagWriter(out, storage=storage) as bag:
-        for topic, msgtype in TOPICS.items():
+        for topic, msgtype in topics.items():
             bag.add_topic(topic, msgtype, latched=topic == "/tf_static")
-        first = int(min(recording.imu_t_ns[0], recording.groundtruth.t_ns[0],
-                        recording.frames[0].t_ns if recording.frames else recording.imu_t_ns[0]))
-        bag.write("/tf_static", first, msgs.tf_static_msg(bag.types, cfg.T_BC, first))
-        for t, _, topic, message in _messages(recording, bag.types, camera):
+        for topic, t, message in stream:
             bag.write(topic, t, message)
         return dict(bag.counts)
+

@@ -3,6 +3,9 @@
 ``add_arguments`` fills an argparse (sub)parser and ``run`` executes it, so the package's
 command line only has to wire them in. Bad input ends with exit code 2 (the command line's
 "nothing could be done") and a one-line reason on stderr; a half-written bag is removed.
+
+``--fault`` (repeatable) damages the bag on purpose, for robustness tests (``faults.py``);
+what was done is recorded in ``faults.json`` inside the bag directory.
 """
 from __future__ import annotations
 
@@ -13,9 +16,14 @@ from pathlib import Path
 
 import numpy as np
 
-from ..core.config import ConfigError, load_config
+from ..core.camera import CameraModel
+from ..core.config import Config, ConfigError, load_config
 from ..io.bag import BagError
-from .bag_maker import Recording, euroc_recording, synthetic_recording, write_recording
+from ..io.messages import RosbagsTypes
+from .bag_maker import (TOPICS, Recording, StreamMessage, bag_stream, euroc_recording,
+                        recording_messages, synthetic_recording, write_stream)
+from .faults import (FaultContext, FaultSpec, apply_file_faults, apply_stream_faults,
+                     describe_faults, parse_fault, write_fault_record)
 from .features import TrackParams
 from .imu import DEFAULT_ACC_BIAS, DEFAULT_GYRO_BIAS
 from .trajectory import MotionSpec
@@ -33,11 +41,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "synthesized feature tracks")
     source.add_argument("--synthetic", action="store_true",
                         help="fully synthetic room-scale trajectory")
-    parser.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    source.add_argument("--from-bag", metavar="BAG", type=Path,
+                        help="an existing EuRoC-style bag, cut and rewritten (with --fault)")
+    parser.add_argument("--seed", type=int, default=0,
+                        help="random seed of the recording and the faults (default 0)")
     parser.add_argument("--duration", type=float, metavar="S",
-                        help="length [s] (default: synthetic 60, EuRoC to the end)")
+                        help="length [s] (default: synthetic 60, EuRoC and bag to the end)")
     parser.add_argument("--start-offset", type=float, default=0.0, metavar="S",
-                        help="EuRoC: start this long after the first ground-truth pose [s]")
+                        help="EuRoC: start this long after the first ground-truth pose; "
+                             "bag: after its first message [s]")
+    parser.add_argument("--fault", action="append", default=[], type=_fault_argument,
+                        metavar="NAME[:k=v,...]",
+                        help="damage the bag on purpose (repeatable; times in s from the "
+                             "first message): " + describe_faults())
     parser.add_argument("--features-per-frame", type=int, default=120, metavar="N",
                         help="tracks per image (default 120)")
     parser.add_argument("--outlier-fraction", type=float, default=0.0, metavar="F",
@@ -65,6 +81,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="replace OUT if it is an existing bag")
 
 
+def _fault_argument(text: str) -> FaultSpec:
+    try:
+        return parse_fault(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
 def _record(args: argparse.Namespace, cfg: object, params: TrackParams) -> Recording:
     if args.euroc is not None:
         return euroc_recording(args.euroc, cfg, params, args.seed, args.start_offset,
@@ -86,32 +109,60 @@ def _prepare_output(out: Path, overwrite: bool) -> None:
     shutil.rmtree(out)
 
 
+def _source(args: argparse.Namespace, cfg: Config
+            ) -> tuple[dict[str, str], list[StreamMessage], Recording | None]:
+    """Topics and messages of the requested source (and the recording behind them)."""
+    if args.from_bag is not None:
+        topics, stream = bag_stream(args.from_bag, args.start_offset, args.duration)
+        return topics, stream, None
+    params = TrackParams(args.features_per_frame, args.track_lifetime, args.pixel_noise,
+                         args.outlier_fraction)
+    recording = _record(args, cfg, params)
+    return dict(TOPICS), recording_messages(recording, cfg, RosbagsTypes()), recording
+
+
+def _summary(args: argparse.Namespace, stream: list[StreamMessage], counts: dict[str, int],
+             recording: Recording | None, faults: list[FaultSpec]) -> str:
+    size_mb = sum(p.stat().st_size for p in args.out.rglob("*") if p.is_file()) / 1e6
+    duration = (stream[-1].log_ns - stream[0].log_ns) / 1e9 if stream else 0.0
+    text = f"wrote {args.out}: {duration:.1f} s, {counts.get('/imu0', 0)} IMU, "
+    if recording is not None:
+        tracks = np.array([len(f) for f in recording.frames])
+        outliers = sum(int(f.outlier.sum()) for f in recording.frames)
+        text += (f"{counts['/cam0/features']} feature frames "
+                 f"({tracks.mean() if len(tracks) else 0:.1f} tracks/frame, "
+                 f"{outliers / max(int(tracks.sum()), 1):.1%} outliers), ")
+    else:
+        text += f"{counts.get('/cam0/features', 0)} feature frames, "
+    text += f"{counts.get('/groundtruth', 0)} ground-truth poses, {size_mb:.1f} MB"
+    if faults:
+        text += f"; faults: {', '.join(f.name for f in faults)}"
+    return text
+
+
 def run(args: argparse.Namespace) -> int:
     """Write the bag; print a one-line summary. Returns the exit code."""
     try:
         cfg = load_config(args.config)
-        params = TrackParams(args.features_per_frame, args.track_lifetime, args.pixel_noise,
-                             args.outlier_fraction)
         if args.duration is not None and args.duration <= 0:
             raise ValueError(f"--duration must be > 0, got {args.duration}")
         _prepare_output(args.out, args.overwrite)
-        recording = _record(args, cfg, params)
+        topics, stream, recording = _source(args, cfg)
+        context = FaultContext(RosbagsTypes(), CameraModel.from_config(cfg), stream[0].log_ns)
+        stream, records = apply_stream_faults(stream, args.fault, context, args.seed)
     except (ValueError, ConfigError, BagError) as exc:
         print(f"{PROG}: error: {exc}", file=sys.stderr)
         return EXIT_UNUSABLE
     try:
-        counts = write_recording(args.out, recording, cfg, args.storage)
-    except (BagError, OSError) as exc:
+        counts = write_stream(args.out, stream, topics, args.storage)
+        records += apply_file_faults(args.out, args.fault)
+        if args.fault:
+            write_fault_record(args.out, args.seed, context.t0_ns, records)
+    except (BagError, OSError, ValueError) as exc:
         shutil.rmtree(args.out, ignore_errors=True)
         print(f"{PROG}: error: {exc}", file=sys.stderr)
         return EXIT_UNUSABLE
-    tracks = np.array([len(f) for f in recording.frames])
-    outliers = sum(int(f.outlier.sum()) for f in recording.frames)
-    size_mb = sum(p.stat().st_size for p in args.out.rglob("*") if p.is_file()) / 1e6
-    print(f"wrote {args.out}: {recording.duration_s:.1f} s, {counts['/imu0']} IMU, "
-          f"{counts['/cam0/features']} feature frames ({tracks.mean() if len(tracks) else 0:.1f}"
-          f" tracks/frame, {outliers / max(int(tracks.sum()), 1):.1%} outliers), "
-          f"{counts['/groundtruth']} ground-truth poses, {size_mb:.1f} MB")
+    print(_summary(args, stream, counts, recording, args.fault))
     return 0
 
 
