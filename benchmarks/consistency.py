@@ -63,6 +63,8 @@ def main() -> int:
     parser.add_argument("--duration", type=float, default=30.0)
     parser.add_argument("--json", help="write the figures here")
     parser.add_argument("--plot-dir", help="write one error-vs-3-sigma plot per backend here")
+    parser.add_argument("--only", action="append", choices=list(CONFIGS),
+                        help="run only this configuration (repeatable)")
     args = parser.parse_args()
     seeds = [100 + i for i in range(args.seeds)]
     band6 = chi2_band(6, args.seeds)
@@ -75,6 +77,8 @@ def main() -> int:
           "yaw σ start / min / end [deg] | ATE [m] |")
     print("|---|---|---|---|---|---|---|")
     for name, overrides in CONFIGS.items():
+        if args.only and name not in args.only:
+            continue
         runs = []
         for seed in seeds:
             runs.append(run_one(overrides, seed, args.duration))

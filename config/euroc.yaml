@@ -76,6 +76,7 @@ vio_backend:
       max_features: 100
       min_observations: 3
       min_parallax_deg: 1.0
+      min_range_m: 0.3
       max_observations: 60
       outlier_gate_sigma: 4.0
       landmark_distance_threshold_m: 40.0
@@ -88,9 +89,10 @@ vio_backend:
       factorization: CHOLESKY
       find_unused_factor_slots: true
     fixed_lag:
-      lag_s: 2.0
+      lag_s: 3.0
       lag_keyframes: 0
       fej: true
+      edge_policy: landmark
       ablation_depth: 20
       max_iterations: 3
       relative_error_tol: 0.0001

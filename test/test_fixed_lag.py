@@ -113,13 +113,13 @@ def test_lag_in_keyframes_bounds_the_window():
     assert sorted(gtsam.Symbol(k).index() for k in backend.window_keys) == [6, 7, 8, 9]
 
 
-@pytest.fixture(scope="module")
-def fixed_lag_run():
+def _watched_run(cfg):
     """A 30 s synthetic run, recording which (track, keyframe) observations went into the
-    prior (the tracks whose factor was folded, seen just before they restart) and which
-    observations every smart factor in the window holds after each keyframe."""
-    recording = synthetic_recording(FL, TrackParams(), seed=3, duration_s=30.0)
-    estimator = Estimator(FL)
+    prior (seen just before the estimator restarts folded tracks or forgets the folded
+    projection factors of landmark tracks) and which observations the live factors of
+    the window hold after each keyframe."""
+    recording = synthetic_recording(cfg, TrackParams(), seed=3, duration_s=30.0)
+    estimator = Estimator(cfg)
     seen_in_prior: set[tuple[int, int]] = set()
     violations: list[tuple[int, int]] = []
     restart = estimator._restart_folded_tracks
@@ -127,7 +127,10 @@ def fixed_lag_run():
     def watching_restart(touched):
         folded = estimator._backend.folded_slots
         for track in [*estimator.tracks.tracks.values(), *touched]:
-            if track.in_graph and track.slot in folded:
+            if track.landmark is not None:
+                seen_in_prior.update((track.track_id, kf) for kf, slot in track.obs_slots.items()
+                                     if slot in folded)
+            elif track.in_graph and track.slot in folded:
                 seen_in_prior.update((track.track_id, kf) for kf in track.keyframes)
         restart(touched)
 
@@ -138,15 +141,31 @@ def fixed_lag_run():
         outputs += new
         if new:
             for track in estimator.tracks.in_graph():
-                violations += [(track.track_id, kf) for kf in track.keyframes
+                live = track.obs_slots if track.landmark is not None else track.keyframes
+                violations += [(track.track_id, kf) for kf in live
                                if (track.track_id, kf) in seen_in_prior]
     return recording, estimator, outputs, seen_in_prior, violations
 
 
-def test_no_observation_is_counted_twice(fixed_lag_run):
-    """Once a track's factor is folded into the prior, no later factor holds any of the
-    observations it held (the track restarts with new observations only)."""
+@pytest.fixture(scope="module")
+def fixed_lag_run():
+    return _watched_run(FL)
+
+
+def test_no_observation_is_counted_twice_with_landmarks(fixed_lag_run):
+    """Tracks reaching the window's edge become landmarks: each observation has one
+    projection factor, folded into the prior at most once, never added again."""
     _, estimator, _, seen_in_prior, violations = fixed_lag_run
+    assert estimator.stats.tracks_to_landmarks > 50
+    assert len(seen_in_prior) > 500
+    assert violations == []
+
+
+def test_no_observation_is_counted_twice_with_restarts():
+    """Once a track's smart factor is folded into the prior, no later factor holds any of
+    the observations it held (the track restarts with new observations only)."""
+    _, estimator, _, seen_in_prior, violations = _watched_run(
+        FL.with_values({"fixed_lag.edge_policy": "restart", "fixed_lag.lag_s": 2.0}))
     assert estimator.stats.tracks_restarted > 50
     assert len(seen_in_prior) > 1000
     assert violations == []
@@ -203,6 +222,10 @@ def test_relinearizing_the_prior_creates_yaw_information_fej_does_not():
     fej = _yaw_sd_ratio({"backend": "fixed_lag"})
     ablation = _yaw_sd_ratio({"backend": "fixed_lag", "fixed_lag.fej": False})
     full = _yaw_sd_ratio({"backend": "isam2"})
+    restart = _yaw_sd_ratio({"backend": "fixed_lag", "fixed_lag.edge_policy": "restart"})
     assert full > 0.99  # full smoothing relinearizes everything at one point: consistent
-    assert fej > 0.8  # the frozen prior: little spurious information
-    assert ablation < 0.3  # the relinearized prior: yaw looks observed
+    assert ablation < 0.2  # the relinearized prior: yaw looks observed
+    # the FEJ prior keeps most of the yaw uncertainty; relinearized poses next to frozen
+    # landmarks still leak some (README, known limitations); without landmarks far less
+    assert fej > 0.35 and fej > 3 * ablation
+    assert restart > 0.8

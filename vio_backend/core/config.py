@@ -136,6 +136,8 @@ PARAMETERS: tuple[ParamSpec, ...] = (
        min=2, max=100),
     _p("tracks.min_parallax_deg", 1.0, "Rotation-compensated parallax a track needs to join the "
        "graph [deg]: low-parallax factors linearize badly.", min=0.0, max=90.0),
+    _p("tracks.min_range_m", 0.3, "A triangulated point closer than this to a camera is "
+       "refused [m].", min=0.0),
     _p("tracks.max_observations", 60, "Oldest observations beyond this are dropped from a track.",
        min=2, max=1000),
     _p("tracks.outlier_gate_sigma", 4.0, "Observations whose whitened reprojection error exceeds "
@@ -158,12 +160,16 @@ PARAMETERS: tuple[ParamSpec, ...] = (
     _p("isam2.find_unused_factor_slots", True, "Reuse the slots of removed factors (keeps the "
        "factor table from growing with every smart-factor update)."),
     # --- Fixed-lag window ---
-    _p("fixed_lag.lag_s", 2.0, "Window length [s]: older keyframes are marginalized into the "
+    _p("fixed_lag.lag_s", 3.0, "Window length [s]: older keyframes are marginalized into the "
        "prior.", min=0.05, max=600.0),
     _p("fixed_lag.lag_keyframes", 0, "Window length in keyframes; when > 0 it is used instead "
        "of fixed_lag.lag_s.", min=0, max=10000),
     _p("fixed_lag.fej", True, "First-estimates Jacobians: variables of the marginalization "
        "prior keep their linearization point in every factor (false only for ablation)."),
+    _p("fixed_lag.edge_policy", "landmark", "A smart factor about to lose its oldest keyframe "
+       "to marginalization: 'landmark' turns it into an explicit landmark with projection "
+       "factors (the track goes on); 'restart' folds it into the prior and restarts the "
+       "track with new observations only.", choices=("landmark", "restart")),
     _p("fixed_lag.ablation_depth", 20, "With fixed_lag.fej false: how many of the latest "
        "marginalizations the relinearized prior is rebuilt from.", min=1, max=10000),
     _p("fixed_lag.max_iterations", 3, "Levenberg-Marquardt iterations per keyframe.", min=1,

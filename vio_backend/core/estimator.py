@@ -70,6 +70,7 @@ class EstimatorStats:
     outliers_rejected: int = 0
     zero_velocity_updates: int = 0
     tracks_restarted: int = 0
+    tracks_to_landmarks: int = 0
     tracks_in_graph: int = 0
     last_solve_ms: float = 0.0
     last_error: str = ""
@@ -300,24 +301,34 @@ class Estimator:
         uv = self.smart.pixels(frame.xy)
         self._gate_predicted(frame, uv, selected, predicted.pose())
         ended = self.tracks.observe_keyframe(k, frame, uv, selected)
-        remove, grown = self._smart_factor_changes(k, ended, predicted.pose(), factors)
+        stamps = self._stamps(k, frame.t_ns)
+        remove, added = self._track_factor_changes(k, frame.t_ns, ended, predicted.pose(),
+                                                   factors, values, stamps)
 
         solve_start = time.perf_counter()
         try:
-            slots = self._backend.update(factors, values, self._stamps(k, frame.t_ns), remove)
+            slots = self._backend.update(factors, values, stamps, remove)
         except SolverError as exc:
             return self._recover(frame, str(exc), start)
         solve_ms = (time.perf_counter() - solve_start) * 1e3
         self._next_index += 1
         self._remove_next = []
-        for track, slot in zip(grown, slots[first_smart:]):
-            track.slot, track.in_graph, track.dirty = slot, True, False
+        for (track, kf), slot in zip(added, slots[first_smart:]):
+            if kf is None:
+                track.slot = slot
+            else:
+                track.obs_slots[kf] = slot
+            track.in_graph, track.dirty = True, False
+        grown = list({id(t): t for t, _ in added}.values())
         self._restart_folded_tracks(grown)
         self.imu.consume_until(frame.t_ns)
         self.policy.accept(frame)
         self._gate_solved([t for t in grown if t.in_graph])
-        output = self._finish(k, frame.t_ns, start, solve_ms, len(frame), decision.reason)
-        if output is not None and self._diverged(output.estimate):
+        try:
+            output = self._finish(k, frame.t_ns, start, solve_ms, len(frame), decision.reason)
+        except SolverError as exc:  # the solve worked, its marginal covariance did not
+            return self._recover(frame, str(exc), start)
+        if self._diverged(output.estimate):
             return self._recover(frame, "divergence: " + self.reason, start)
         return output
 
@@ -349,25 +360,40 @@ class Estimator:
                                              gtsam.noiseModel.Diagonal.Sigmas(sigmas)))
         self.stats.zero_velocity_updates += 1
 
-    def _smart_factor_changes(self, k: int, ended: list[Track], predicted: gtsam.Pose3,
-                              factors: gtsam.NonlinearFactorGraph
-                              ) -> tuple[list[int], list[Track]]:
-        """Slots to remove and tracks whose (new) factor is appended to ``factors``.
+    def _track_factor_changes(self, k: int, t_ns: int, ended: list[Track],
+                              predicted: gtsam.Pose3, factors: gtsam.NonlinearFactorGraph,
+                              values: gtsam.Values, stamps: dict[int, float]
+                              ) -> tuple[list[int], list[tuple[Track, int | None]]]:
+        """Slots to remove, and (track, keyframe) of every factor appended to ``factors``
+        (keyframe None for a smart factor, else the projection factor of that keyframe).
 
-        A track in the graph is rebuilt when its observations changed (a new one, or an
-        outlier removed); the old factor goes by slot in the same update. Other tracks join
-        once ``_ready_to_join``. A track that ended keeps its factor as it is.
+        A smart track in the graph is rebuilt when its observations changed (a new one, or
+        an outlier removed); the old factor goes by slot in the same update. Other tracks
+        join once ``_ready_to_join``. In a fixed-lag window with the 'landmark' edge
+        policy, a smart track about to lose its oldest keyframe to marginalization becomes
+        an explicit landmark first (see ``_to_landmark``); a landmark track then gets one
+        projection factor per new observation. A track that ended keeps its factors.
         """
         in_window = self._window_keyframes(k)
+        leaving = self._leaving_keyframes(t_ns)
         remove = list(self._remove_next)
-        grown: list[Track] = []
+        added: list[tuple[Track, int | None]] = []
         for track in [t for t in ended if t.in_graph] + list(self.tracks.tracks.values()):
+            if track.landmark is not None:
+                if track.keyframes and track.keyframes[-1] == k and k not in track.obs_slots:
+                    factors.add(self.smart.projection(track, -1, track.landmark))
+                    added.append((track, k))
+                    stamps[track.landmark] = t_ns * 1e-9
+                continue
             if track.in_graph:
-                if track.dirty:
+                if leaving and track.point_W is not None and leaving & set(track.keyframes):
+                    remove.append(track.slot)
+                    added += self._to_landmark(track, factors, values, stamps, t_ns)
+                elif track.dirty:
                     remove.append(track.slot)
                     if len(track) >= 2:
                         factors.add(self.smart.build(track))
-                        grown.append(track)
+                        added.append((track, None))
                     else:
                         track.in_graph, track.slot = False, None
                 continue
@@ -375,8 +401,34 @@ class Estimator:
                 track.keep_keyframes(in_window)
             if not track.ended and self._ready_to_join(track, k, predicted):
                 factors.add(self.smart.build(track))
-                grown.append(track)
-        return remove, grown
+                added.append((track, None))
+        return remove, added
+
+    def _to_landmark(self, track: Track, factors: gtsam.NonlinearFactorGraph,
+                     values: gtsam.Values, stamps: dict[int, float],
+                     t_ns: int) -> list[tuple[Track, int | None]]:
+        """Replace a smart factor by an explicit landmark and one projection factor per
+        observation, before its oldest keyframe is marginalized. The marginalization then
+        keeps the landmark in the prior's separator, so later observations of the same
+        point still link to the old ones; a smart factor would be folded with its point
+        and the track would have to start again. The landmark's stamp is that of its
+        newest observation: it leaves the window with the last keyframe that saw it."""
+        key = gtsam.symbol("l", track.track_id)
+        values.insert(key, gtsam.Point3(*track.point_W))
+        stamps[key] = t_ns * 1e-9
+        track.landmark, track.slot = key, None
+        for i in range(len(track)):
+            factors.add(self.smart.projection(track, i, key))
+        self.stats.tracks_to_landmarks += 1
+        return [(track, kf) for kf in track.keyframes]
+
+    def _leaving_keyframes(self, t_ns: int) -> set[int]:
+        """Keyframes the window marginalizes in this update (landmark edge policy only)."""
+        leaving_keys = getattr(self._backend, "leaving_keys", None)
+        if leaving_keys is None or self.cfg["fixed_lag.edge_policy"] != "landmark":
+            return set()
+        return {gtsam.Symbol(key).index() for key in leaving_keys(t_ns * 1e-9)
+                if gtsam.Symbol(key).chr() == ord("x")}
 
     def _window_keyframes(self, k: int) -> set[int] | None:
         """Keyframes whose pose is still in a fixed-lag window (None: iSAM2 keeps all)."""
@@ -391,10 +443,17 @@ class Estimator:
         """Tracks whose factor a fixed-lag window folded into its prior start afresh
         (``touched``: the tracks of this update, ended ones included)."""
         folded = getattr(self._backend, "folded_slots", None)
-        if not folded:
+        if folded is None:
             return
+        estimate = self._backend.estimate
         for track in {id(t): t for t in [*self.tracks.tracks.values(), *touched]}.values():
-            if track.in_graph and track.slot in folded:
+            if track.landmark is not None:
+                for kf in [kf for kf, slot in track.obs_slots.items() if slot in folded]:
+                    del track.obs_slots[kf]  # that observation now lives in the prior
+                if not estimate.exists(track.landmark):  # the landmark itself left
+                    track.restart()
+                    self.stats.tracks_restarted += 1
+            elif track.in_graph and track.slot in folded:
                 track.restart()
                 self.stats.tracks_restarted += 1
 
@@ -416,7 +475,10 @@ class Estimator:
             track.remove_observation(track.keyframes[worst])
             self.stats.outliers_rejected += 1
             return False
-        return rep.parallax_deg >= self.cfg["tracks.min_parallax_deg"]
+        # a point next to the cameras is a degenerate triangulation (tiny baseline with a
+        # wrong observation), whatever angle it subtends
+        return (rep.parallax_deg >= self.cfg["tracks.min_parallax_deg"]
+                and rep.min_range_m >= self.cfg["tracks.min_range_m"])
 
     def _gate_predicted(self, frame: FeatureFrame, uv: np.ndarray, selected: np.ndarray,
                         pose: gtsam.Pose3) -> None:
@@ -440,6 +502,9 @@ class Estimator:
         gate = self.cfg["tracks.outlier_gate_sigma"]
         estimate = self._backend.estimate
         for track in tracks:
+            if track.landmark is not None:
+                self._gate_landmark(track, estimate, gate)
+                continue
             rep = self.smart.reprojection(track, estimate)
             if rep.point_W is None:
                 continue
@@ -452,6 +517,26 @@ class Estimator:
                 if len(track) < 2:
                     self._remove_next.append(track.slot)
                     track.in_graph, track.slot = False, None
+
+    def _gate_landmark(self, track: Track, estimate: gtsam.Values, gate: float) -> None:
+        """The same gate for a landmark track: its worst observation still in the window
+        loses its projection factor at the next update."""
+        if not estimate.exists(track.landmark):
+            return
+        track.point_W = np.asarray(estimate.atPoint3(track.landmark))
+        live = [i for i, kf in enumerate(track.keyframes) if kf in track.obs_slots]
+        if not live:
+            return
+        R_WC, p_WC = self.smart.camera_poses([estimate.atPose3(X(track.keyframes[i]))
+                                              for i in live])
+        errors = self.smart.whitened_errors(track.point_W, R_WC, p_WC,
+                                            np.asarray([track.uv[i] for i in live]))
+        worst = int(np.argmax(errors))
+        if errors[worst] > gate:
+            kf = track.keyframes[live[worst]]
+            self._remove_next.append(track.obs_slots.pop(kf))
+            track.remove_observation(kf)
+            self.stats.outliers_rejected += 1
 
     def _finish(self, k: int, t_ns: int, start: float, solve_ms: float, features: int,
                 reason: str) -> KeyframeOutput:

@@ -11,7 +11,12 @@ connected ("separator") variables becomes a ``LinearContainerFactor``:
 
 That is the first-estimates prior (``fixed_lag.fej: true``). Its Jacobian never moves, so
 the directions the marginalized measurements could not observe (global position and yaw)
-stay without information, however the estimate moves later.
+stay without information, however the estimate moves later. Explicit landmarks that
+enter the prior also keep their first estimate as linearization point in every factor
+(their estimate moves as x0 ⊕ δ): relinearizing a point that a frozen prior ties to
+marginalized poses rotates it out of the prior's nullspace and makes yaw look observed.
+Poses and velocities stay relinearized: holding them too froze nearly the whole window
+(smart factors fold with all their poses) and cost accuracy.
 
 The ablation (``fixed_lag.fej: false``) relinearizes the prior: before every solve the
 nonlinear factors folded by the last ``fixed_lag.ablation_depth`` marginalizations are
@@ -82,7 +87,10 @@ class FixedLagBackend:
         self.relative_tol = cfg["fixed_lag.relative_error_tol"]
         self._factors: dict[int, gtsam.NonlinearFactor] = {}
         self._key_slots: dict[int, set[int]] = {}
-        self._theta = gtsam.Values()
+        self._theta = gtsam.Values()  # linearization point
+        self._fixed: set[int] = set()  # FEJ landmarks: linearization point held at x0
+        self._delta: dict[int, np.ndarray] = {}  # their estimate is x0 ⊕ delta
+        self._estimate = gtsam.Values()
         self._timestamps: dict[int, float] = {}
         self._next_slot = 0
         self._linear: gtsam.GaussianFactorGraph | None = None
@@ -107,13 +115,14 @@ class FixedLagBackend:
             self._optimize()
             self.folded_slots = set()
             self._marginalize_old()
+            self._estimate = self._evaluation_point()
         except (RuntimeError, ValueError) as exc:
             raise SolverError(first_sentence(exc)) from exc
         return slots
 
     @property
     def estimate(self) -> gtsam.Values:
-        return self._theta
+        return self._estimate
 
     def joint_covariance(self, keys: list[int]) -> np.ndarray:
         """Joint marginal of ``keys`` from the last linear system of the solve (the newest
@@ -167,37 +176,65 @@ class FixedLagBackend:
         return graph
 
     # ------------------------------------------------------------------ solving
+    def _evaluation_point(self) -> gtsam.Values:
+        """theta, with the FEJ landmarks moved by their offsets."""
+        if not self._delta:
+            return gtsam.Values(self._theta)
+        held = gtsam.VectorValues()
+        for key, d in self._delta.items():
+            held.insert(key, d)
+        return _retract_some(self._theta, held)
+
     def _optimize(self) -> None:
         """Gauss-Newton over the window, damped (Levenberg-Marquardt) only when a step
         would increase the error. The last linear system is kept for the covariance."""
         graph = self._graph()
-        error = graph.error(self._theta)
+        error = graph.error(self._evaluation_point())
         for _ in range(self.max_iterations):
             linear = graph.linearize(self._theta)
             self._linear = linear
             lam = 0.0
             while True:
-                candidate = self._theta.retract(_solve(linear, self._theta, lam))
+                step = _solve(linear, self._theta, lam, self._delta)
+                candidate = self._theta.retract(step)
                 new_error = graph.error(candidate)
                 if new_error <= error:
                     break
                 lam = LAMBDA_INITIAL if lam == 0.0 else lam * LAMBDA_FACTOR
                 if lam > LAMBDA_MAX:
                     return  # no step decreases the error: keep the current solution
-            self._theta = candidate
+            self._accept(candidate, step)
             converged = error - new_error <= self.relative_tol * max(error, 1e-12)
             error = new_error
             if converged:
                 return
 
+    def _accept(self, candidate: gtsam.Values, step: gtsam.VectorValues) -> None:
+        """Move the linearization point to ``candidate``, except for the FEJ landmarks,
+        which keep x0 and carry the step (taken from x0) as their offset."""
+        if not self._fixed:
+            self._theta = candidate
+            return
+        for key in self._fixed:
+            self._delta[key] = np.asarray(step.at(key))
+        held = _subset(self._theta, sorted(self._fixed))
+        self._theta = candidate
+        self._theta.update(held)
+
     # ------------------------------------------------------------------ marginalization
-    def _cutoff(self) -> float:
-        stamps = sorted(set(self._timestamps.values()))
+    def _cutoff(self, t_new: float | None = None) -> float:
+        """Stamps before this leave the window (``t_new``: as if a state at it existed)."""
+        stamps = sorted(set(self._timestamps.values()) | ({t_new} if t_new is not None else set()))
         if not stamps:
             return -np.inf
         if self.lag_keyframes > 0:
             return stamps[-self.lag_keyframes] if len(stamps) > self.lag_keyframes else -np.inf
         return stamps[-1] - self.lag_s
+
+    def leaving_keys(self, t_new: float) -> list[int]:
+        """Keys the next update, whose newest stamp is ``t_new``, will marginalize."""
+        cutoff = self._cutoff(t_new)
+        return [key for key, t in self._timestamps.items() if t < cutoff]
 
     def _marginalize_old(self) -> None:
         cutoff = self._cutoff()
@@ -213,13 +250,17 @@ class FixedLagBackend:
         for factor in folded:
             sources.add(factor)
         gaussians, separator = schur_prior(sources, self._theta, keys)
-        marginal_values = _subset(self._theta, keys)
+        marginal_values = _subset(self._evaluation_point(), keys)
         for slot in slots:
             self._remove(slot)
         for key in keys:
             self._theta.erase(key)
             self._timestamps.pop(key, None)
             self._key_slots.pop(key, None)
+            self._fixed.discard(key)
+            self._delta.pop(key, None)
+        if self.fej:
+            self._fixed.update(k for k in separator if gtsam.Symbol(k).chr() == ord("l"))
         point = _subset(self._theta, separator)
         outputs = [gtsam.LinearContainerFactor(g, point) for g in gaussians]
         for factor in outputs:
@@ -262,9 +303,10 @@ class FixedLagBackend:
             self.prior_points[self._insert(factor)] = point
 
 
-def _solve(linear: gtsam.GaussianFactorGraph, theta: gtsam.Values,
-           lam: float) -> gtsam.VectorValues:
-    """The step minimizing the linearized error, plus λ|δ|² when λ > 0."""
+def _solve(linear: gtsam.GaussianFactorGraph, theta: gtsam.Values, lam: float,
+           targets: dict[int, np.ndarray]) -> gtsam.VectorValues:
+    """The step from theta minimizing the linearized error, plus λ|δ − δ_now|² when λ > 0
+    (δ_now: the offsets of the FEJ landmarks, zero elsewhere)."""
     if lam == 0.0:
         return linear.optimize()
     damped = gtsam.GaussianFactorGraph()
@@ -273,8 +315,17 @@ def _solve(linear: gtsam.GaussianFactorGraph, theta: gtsam.Values,
     for key in theta.keys():
         dim = zero.at(key).shape[0]
         damped.push_back(gtsam.JacobianFactor(
-            key, np.eye(dim), np.zeros(dim), gtsam.noiseModel.Isotropic.Sigma(dim, 1 / np.sqrt(lam))))
+            key, np.eye(dim), targets.get(key, np.zeros(dim)),
+            gtsam.noiseModel.Isotropic.Sigma(dim, 1 / np.sqrt(lam))))
     return damped.optimize()
+
+
+def _retract_some(values: gtsam.Values, delta: gtsam.VectorValues) -> gtsam.Values:
+    """``values`` with the keys of ``delta`` retracted by it."""
+    moved = _subset(values, [k for k in values.keys() if delta.exists(k)])
+    out = gtsam.Values(values)
+    out.update(moved.retract(delta))
+    return out
 
 
 def _subset(values: gtsam.Values, keys: list[int]) -> gtsam.Values:

@@ -42,6 +42,7 @@ class Reprojection:
     point_W: np.ndarray | None
     whitened: np.ndarray  # |r| / σ per observation, r = h(x) − z
     parallax_deg: float = 0.0  # triangulation angle, see triangulation_angle_deg
+    min_range_m: float = 0.0  # distance from the point to the nearest camera centre
 
 
 _STATUS = {
@@ -88,13 +89,19 @@ class SmartFactorBuilder:
         R_WC, p_WC = self.camera_poses([values.atPose3(X(kf)) for kf in track.keyframes])
         return Reprojection(status, point,
                             self.whitened_errors(point, R_WC, p_WC, np.asarray(track.uv)),
-                            triangulation_angle_deg(point, p_WC))
+                            triangulation_angle_deg(point, p_WC),
+                            float(np.linalg.norm(p_WC - point, axis=1).min()))
 
     def camera_poses(self, poses_WB: list[gtsam.Pose3]) -> tuple[np.ndarray, np.ndarray]:
         """Stacked camera rotations (M, 3, 3) and positions (M, 3) in the world."""
         R_WB = np.array([p.rotation().matrix() for p in poses_WB]).reshape(-1, 3, 3)
         p_WB = np.array([p.translation() for p in poses_WB]).reshape(-1, 3)
         return R_WB @ self.T_BC[:3, :3], p_WB + R_WB @ self.T_BC[:3, 3]
+
+    def projection(self, track: Track, i: int, landmark: int) -> gtsam.NonlinearFactor:
+        """The explicit projection factor of observation ``i`` of ``track``."""
+        return gtsam.GenericProjectionFactorCal3_S2(
+            track.uv[i], self.noise, X(track.keyframes[i]), landmark, self.K, self.body_P_cam)
 
     def whitened_errors(self, point_W: np.ndarray, R_WC: np.ndarray, p_WC: np.ndarray,
                         uv: np.ndarray) -> np.ndarray:

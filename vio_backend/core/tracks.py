@@ -30,6 +30,8 @@ class Track:
     point_W: np.ndarray | None = None  # last valid triangulation, world frame
     rejected: int = 0  # observations removed by the outlier gate
     ended: bool = False
+    landmark: int | None = None  # key of its explicit landmark, once it has one
+    obs_slots: dict[int, int] = field(default_factory=dict)  # keyframe -> projection slot
 
     def __len__(self) -> int:
         return len(self.keyframes)
@@ -52,6 +54,7 @@ class Track:
         factor, so nothing is counted twice."""
         self.keyframes, self.xy, self.uv = [], [], []
         self.in_graph, self.slot, self.dirty = False, None, False
+        self.landmark, self.obs_slots = None, {}
 
     def keep_keyframes(self, keep: set[int] | frozenset[int]) -> None:
         """Drop observations of keyframes that left the window (track not in the graph)."""
