@@ -164,8 +164,9 @@ PARAMETERS: tuple[ParamSpec, ...] = (
        "prior.", min=0.05, max=600.0),
     _p("fixed_lag.lag_keyframes", 0, "Window length in keyframes; when > 0 it is used instead "
        "of fixed_lag.lag_s.", min=0, max=10000),
-    _p("fixed_lag.fej", True, "First-estimates Jacobians: variables of the marginalization "
-       "prior keep their linearization point in every factor (false only for ablation)."),
+    _p("fixed_lag.fej", True, "First-estimates Jacobians: the marginalization prior keeps the "
+       "Jacobian and point of its creation, and landmarks in it keep that point in every "
+       "factor. false is an ablation that relinearizes the prior at the current estimate."),
     _p("fixed_lag.edge_policy", "landmark", "A smart factor about to lose its oldest keyframe "
        "to marginalization: 'landmark' turns it into an explicit landmark with projection "
        "factors (the track goes on); 'restart' folds it into the prior and restarts the "
