@@ -99,9 +99,13 @@ def _check_topics(bag: Path) -> BagSummary:
 
 def run_replay(bag: str | Path, out_dir: str | Path, cfg: Config,
                groundtruth: str | Path | None = None, stream: TextIO | None = sys.stderr,
-               warn: Callable[[str], None] | None = None) -> ReplayResult:
+               warn: Callable[[str], None] | None = None,
+               arrival_order: bool = False) -> ReplayResult:
     """Replay ``bag`` into ``out_dir``. Raises BagError only when nothing could be read;
-    a failure part-way is reported in ``ReplayResult.error`` after writing the outputs."""
+    a failure part-way is reported in ``ReplayResult.error`` after writing the outputs.
+
+    ``arrival_order`` feeds the messages in log order, as a live node receives them, so
+    the estimator's own handling of late and repeated samples is what gets exercised."""
     bag = Path(bag)
     out_dir = Path(out_dir)
     summary = _check_topics(bag)
@@ -127,7 +131,7 @@ def run_replay(bag: str | Path, out_dir: str | Path, cfg: Config,
     error = None
     start = time.perf_counter()
     try:
-        for topic, _, t_ns, msg in read_messages(bag, topics):
+        for topic, _, t_ns, msg in read_messages(bag, topics, arrival_order=arrival_order):
             t_first = t_ns if t_first is None else t_first
             if topic == TOPIC_IMU:
                 outputs += adapter.on_imu(msg)
