@@ -29,7 +29,6 @@ from ..core.types import ImuSample
 from ..io import euroc
 from ..io import messages as msgs
 from ..io.bag import BagError, BagWriter, bag_summary, read_logged
-from ..io.messages import RosbagsTypes
 from ..io.groundtruth import Trajectory
 from .features import SyntheticFrame, TrackParams, synthesize_tracks
 from .imu import DEFAULT_ACC_BIAS, DEFAULT_GYRO_BIAS, ImuNoise, synthesize_imu

@@ -55,13 +55,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="damage the bag on purpose (repeatable; times in s from the "
                              "first message): " + describe_faults())
     parser.add_argument("--features-per-frame", type=int, default=120, metavar="N",
-                        help="tracks per image (default 120)")
+                        help="synthetic, EuRoC: tracks per image (default 120)")
     parser.add_argument("--outlier-fraction", type=float, default=0.0, metavar="F",
-                        help="fraction of measurements replaced by a random pixel (default 0)")
+                        help="synthetic, EuRoC: fraction of measurements replaced by a random "
+                             "pixel (default 0)")
     parser.add_argument("--track-lifetime", type=float, default=30.0, metavar="FRAMES",
-                        help="mean track lifetime in images before random loss (default 30)")
+                        help="synthetic, EuRoC: mean track lifetime in images before random "
+                             "loss (default 30)")
     parser.add_argument("--pixel-noise", type=float, default=1.0, metavar="PX",
-                        help="measurement noise sigma [px] (default 1)")
+                        help="synthetic, EuRoC: measurement noise sigma [px] (default 1)")
     parser.add_argument("--imu-noise", action=argparse.BooleanOptionalAction, default=True,
                         help="synthetic: IMU white noise and bias random walk (default on)")
     parser.add_argument("--gyro-bias", type=float, nargs=3, default=DEFAULT_GYRO_BIAS,

@@ -340,7 +340,8 @@ def _malformed(stream: list[StreamMessage], params: dict[str, Any], ctx: FaultCo
                rng: np.random.Generator) -> tuple[list[StreamMessage], dict[str, Any]]:
     """A fraction of the feature messages rewritten, cycling in time order through: an
     empty cloud (valid), unnamed channels in the VINS-Mono order (valid), an extra unknown
-    named channel (valid), a channel with one value more than there are points (malformed: dropped)."""
+    named channel (valid), a channel with one value more than there are points (malformed,
+    to be dropped)."""
     candidates = _indices(stream, TOPIC_FEATURES, _window(params, ctx))
     chosen = np.sort(rng.choice(candidates, _how_many(params["fraction"], len(candidates)),
                                 replace=False)) if candidates else np.zeros(0, dtype=int)
@@ -517,14 +518,20 @@ def parse_fault(text: str) -> FaultSpec:
     return FaultSpec(name, params)
 
 
+# What an unset optional parameter means, for --help.
+_UNSET = {"duration": "end", "at": "end", "back": "start"}
+
+
 def describe_faults() -> str:
-    """One line per fault for ``--help``: name, parameters with defaults, meaning."""
-    lines = []
-    for name, kind in KINDS.items():
-        args = ",".join(f"{k}={'?' if v is None and k in kind.required else v}"
-                        for k, v in kind.defaults.items())
-        lines.append(f"{name}[:{args}]: {kind.help}")
-    return "; ".join(lines)
+    """Every fault for ``--help``: name, parameters with defaults (? = required), meaning."""
+    def shown(key: str, value: float | None, kind: _Kind) -> str:
+        if key in kind.required:
+            return "?"
+        return _UNSET[key] if value is None else f"{value:g}"
+
+    return "; ".join(
+        f"{name}[:{','.join(f'{k}={shown(k, v, kind)}' for k, v in kind.defaults.items())}]: "
+        f"{kind.help}" for name, kind in KINDS.items())
 
 
 def fault_rng(seed: int, name: str, occurrence: int) -> np.random.Generator:
