@@ -13,6 +13,8 @@ from vio_backend.sim.bag_maker import synthetic_recording
 from vio_backend.sim.features import TrackParams
 from vio_backend.sim.trajectory import MotionSpec
 
+pytestmark = pytest.mark.slow
+
 CFG = Config()
 
 

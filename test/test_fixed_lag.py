@@ -16,6 +16,8 @@ from vio_backend.sim import feed
 from vio_backend.sim.bag_maker import synthetic_recording
 from vio_backend.sim.features import TrackParams
 
+pytestmark = pytest.mark.slow
+
 FL = Config({"backend": "fixed_lag"})
 
 

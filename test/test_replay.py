@@ -14,6 +14,8 @@ from vio_backend.io.bag import read_messages
 from vio_backend.io.groundtruth import read_trajectory, write_tum
 from vio_backend.io.messages import odometry_from_msg
 
+pytestmark = pytest.mark.slow
+
 REPO = Path(__file__).resolve().parents[1]
 BUNDLED = REPO / "bags" / "mh01_features"
 
