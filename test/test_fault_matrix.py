@@ -509,6 +509,8 @@ def test_back_to_tracking_within_2_s(matrix: Matrix, case: Case):
     run, _ = matrix.case(case)
     end = fault_end_s(run)
     settled = settled_tracking_s(stream_times(run), end)
+    print(f"{case.key}: back to TRACKING "
+          f"{'never' if settled is None else f'{settled - end:.2f} s'} after the fault's end")
     assert settled is not None, f"never settles in TRACKING after {end:.1f} s"
     assert settled - end <= RECOVERY_S
 
