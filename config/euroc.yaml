@@ -14,6 +14,8 @@ vio_backend:
       gravity: 9.81
       rate_hz: 200.0
       max_gap_s: 0.05
+      max_acc: 80.0
+      max_gyro: 15.0
       gap_acc_sigma: 2.0
       gap_gyro_sigma: 0.5
     camera:
@@ -98,6 +100,8 @@ vio_backend:
       relative_error_tol: 0.0001
     recovery:
       max_speed: 20.0
+      max_acc: 40.0
+      lookback_s: 0.5
       max_acc_bias: 2.0
       max_gyro_bias: 0.5
     features:

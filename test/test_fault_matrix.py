@@ -85,10 +85,13 @@ SOURCES = (SYNTHETIC, CUT)
 
 FAULTS = ("imu-nan", "feature-nan", "imu-duplicates", "imu-reorder", "imu-gap",
           "camera-blackout", "outliers", "wrong-associations", "outliers+wrong-associations",
-          "malformed", "time-jump", "imu-spike", "truncate", "corrupt")
+          "malformed", "time-jump", "imu-spike", "imu-spike-plausible", "truncate", "corrupt")
 FILE_FAULTS = ("truncate", "corrupt")
 DATA_FAULTS = tuple(f for f in FAULTS if f not in FILE_FAULTS)
-RECOVERING_FAULTS = ("imu-gap", "camera-blackout", "imu-spike")  # time-jump: own test
+RECOVERING_FAULTS = ("imu-gap", "camera-blackout", "imu-spike", "imu-spike-plausible")
+# (time-jump: own test). "imu-spike" (+60 m/s^2 on every axis, |a| ~ 110) is beyond the
+# sensor's range and refused sample by sample, so it becomes an IMU gap; the plausible one
+# (+25, |a| ~ 47) is accepted and must be caught as divergence.
 
 
 def fault_args(fault: str, source: Source, seed: int) -> tuple[str, ...]:
@@ -109,6 +112,7 @@ def fault_args(fault: str, source: Source, seed: int) -> tuple[str, ...]:
         "malformed": (f"malformed:{window}",),
         "time-jump": (f"time-jump:at={at}",),
         "imu-spike": (f"imu-spike:at={at}",),
+        "imu-spike-plausible": (f"imu-spike:at={at},acc=25",),
         "truncate": (f"truncate:keep={0.9 if second else 0.6}",),
         "corrupt": (f"corrupt:offset={0.7 if second else 0.5}",),
     }[fault]
@@ -138,13 +142,14 @@ CASES = [Case(f, s, seed) for f in FAULTS for s in SOURCES for seed in SEEDS]
 
 # Cases the estimator does not pass yet: (test, case) -> what it does wrong, as observed.
 # strict: a fix turns them into failures, so a mark cannot outlive its bug.
-SPIKE = ("an IMU spike (+60 m/s^2, 0.3 s) is fused as TRACKING until the speed passes "
-         "recovery.max_speed; each recovery restarts from the keyframe before, already "
-         "fused, propagated through the spike (~32 m/s), so it re-diverges at every "
-         "keyframe (97-119 divergences, RECOVERING to the end, ATE 97-182 m)")
+PLAUSIBLE_SPIKE = ("+25 m/s^2 on every axis for 0.3 s passes the per-sample range check; "
+                   "the divergence checks catch it a keyframe late and the restart, from "
+                   "0.5 s before, meets the rest of the burst: ATE 0.3-12.7 m")
 XFAIL: dict[tuple[str, str], str] = {
-    **{(test, f"imu-spike-{source.name}-seed{seed}"): SPIKE
-       for test in ("recovery", "ate", "divergence") for source in SOURCES for seed in SEEDS},
+    **{(test, f"imu-spike-plausible-{source.name}-seed{seed}"): PLAUSIBLE_SPIKE
+       for test in ("ate",) for source in SOURCES for seed in SEEDS},
+    **{("recovery", f"imu-spike-plausible-bundled-seed{seed}"): PLAUSIBLE_SPIKE
+       for seed in SEEDS},
     ("ate", "imu-nan-bundled-seed1"): "36 NaN IMU samples dropped after 22 s: ATE 0.0893 m "
                                       "vs clean 0.0628 m (1.42x > 1.1x)",
     ("ate", "feature-nan-bundled-seed1"): "1 % of the features (NaN) dropped after 22 s: ATE "
@@ -531,7 +536,7 @@ def ate_bound(case: Case, clean_ate: float, record: dict[str, Any]) -> tuple[flo
     fault = case.fault
     if fault in ("outliers", "wrong-associations", "outliers+wrong-associations"):
         return 1.5 * clean_ate, "1.5x clean (gated)"
-    if fault in ("imu-gap", "imu-spike"):
+    if fault in ("imu-gap", "imu-spike", "imu-spike-plausible"):
         duration = record["interval_s"][1] - record["interval_s"][0]
         allowed = 0.5 * CFG["imu.gap_acc_sigma"] * duration**2
         return clean_ate + allowed, f"clean + {allowed:.3f} m (unknown motion over {duration:g} s)"
@@ -687,7 +692,18 @@ def test_time_jump_resets_and_reinitializes(matrix: Matrix, case: Case):
     assert second_ate <= 1.1 * clean_ate
 
 
-@pytest.mark.parametrize("case", cases("divergence", ("imu-spike",)))
+@pytest.mark.parametrize("case", cases("implausible", ("imu-spike",)))
+def test_samples_beyond_the_sensor_range_are_refused(matrix: Matrix, case: Case):
+    """A burst beyond the IMU's range is refused sample by sample and counted; what is
+    left is an IMU gap, recovered as one (the recovery and ATE tests check that)."""
+    run, _ = matrix.case(case)
+    state = run.metrics["final_state"]
+    assert state["imu_buffer"]["implausible"] >= 50  # 0.3 s at 200 Hz, a few lost at cuts
+    assert state["estimator"]["imu_gaps"] >= 1
+    assert state["estimator"]["divergences"] == 0
+
+
+@pytest.mark.parametrize("case", cases("divergence", ("imu-spike-plausible",)))
 def test_divergence_is_detected_and_recovered(matrix: Matrix, case: Case):
     """Absurd accelerations: detected and counted, RECOVERING (ERROR in diagnostics)
     while recovering, and afterwards a physically possible state again."""

@@ -75,6 +75,9 @@ PARAMETERS: tuple[ParamSpec, ...] = (
     _p("imu.max_gap_s", 0.05, "An IMU gap longer than this restarts the graph from the "
        "IMU-propagated state, its covariance grown by the gap (see imu.gap_*_sigma).",
        min=0.0),
+    _p("imu.max_acc", 80.0, "Samples whose specific force exceeds this are glitches and are "
+       "refused (the ADIS16448 saturates at 176) [m/s^2].", min=0.0),
+    _p("imu.max_gyro", 15.0, "Samples whose rate exceeds this are refused [rad/s].", min=0.0),
     _p("imu.gap_acc_sigma", 2.0, "Unknown acceleration assumed during an IMU gap [m/s^2].",
        min=0.0),
     _p("imu.gap_gyro_sigma", 0.5, "Unknown rotation rate assumed during an IMU gap [rad/s].",
@@ -179,6 +182,10 @@ PARAMETERS: tuple[ParamSpec, ...] = (
        "than this fraction.", min=0.0, max=1.0),
     # --- Recovery ---
     _p("recovery.max_speed", 20.0, "A speed above this is divergence [m/s].", min=0.1),
+    _p("recovery.max_acc", 40.0, "A velocity change between two keyframes faster than this is "
+       "divergence [m/s^2].", min=0.1),
+    _p("recovery.lookback_s", 0.5, "After a divergence, restart from the newest state at least "
+       "this much older than the diverged one [s].", min=0.0, max=10.0),
     _p("recovery.max_acc_bias", 2.0, "An accelerometer bias above this is divergence [m/s^2].",
        min=0.01),
     _p("recovery.max_gyro_bias", 0.5, "A gyro bias above this is divergence [rad/s].", min=0.001),

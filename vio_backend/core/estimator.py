@@ -121,7 +121,8 @@ class Estimator:
     def __init__(self, cfg: Config, backend_factory: BackendFactory | None = None) -> None:
         self.cfg = cfg
         self._backend_factory = backend_factory or default_backend_factory
-        self.imu = ImuBuffer(retain_ns=int(cfg["init.rest_window_s"] * 1e9))
+        self.imu = ImuBuffer(retain_ns=int(cfg["init.rest_window_s"] * 1e9),
+                             max_acc=cfg["imu.max_acc"], max_gyro=cfg["imu.max_gyro"])
         self.rest = RestDetector(cfg)
         self.policy = KeyframePolicy(cfg)
         self.tracks = TrackManager(cfg["tracks.max_observations"])
@@ -134,7 +135,8 @@ class Estimator:
         self._pending: deque[FeatureFrame] = deque()
         self._backend: Backend | None = None
         self._last: _Last | None = None
-        self._previous: _Last | None = None  # the state before _last: recovery point
+        self._previous: _Last | None = None  # the state before _last
+        self._history: deque[_Last] = deque(maxlen=64)  # recent states: divergence recovery
         self._recovered_at = -1
         self._last_vision_ns: int | None = None
         self._next_index = 0
@@ -169,6 +171,7 @@ class Estimator:
         self._backend = None
         self._last = None
         self._previous = None
+        self._history.clear()
         self._last_vision_ns = None
         self._remove_next = []
         self.state = TrackingState.WAITING_FOR_REST
@@ -546,6 +549,8 @@ class Estimator:
         bias = estimate.atConstantBias(B(k))
         joint = self._backend.joint_covariance([X(k), V(k)])
         self._previous = self._last
+        if self._last is not None:
+            self._history.append(self._last)
         self._last = _Last(t_ns, pose, velocity, bias, joint[:6, :6], joint[6:, 6:], k,
                            joint_cov=joint)
         self.stats.keyframes += 1
@@ -598,8 +603,14 @@ class Estimator:
 
     # ------------------------------------------------------------------ recovery
     def _diverged(self, est: NavEstimate) -> bool:
+        """Beyond physical limits: speed, biases, or a velocity change between keyframes
+        that no airframe makes (a burst of bad IMU data shows there first)."""
         cfg = self.cfg
+        before = self._previous
+        dv = (np.linalg.norm(est.v_W - before.velocity) / max((est.t_ns - before.t_ns) * 1e-9, 1e-3)
+              if before is not None else 0.0)
         checks = [
+            (dv > cfg["recovery.max_acc"], f"velocity change at {dv:.0f} m/s^2"),
             (np.linalg.norm(est.v_W) > cfg["recovery.max_speed"],
              f"speed {np.linalg.norm(est.v_W):.1f} m/s"),
             (np.linalg.norm(est.bias_acc) > cfg["recovery.max_acc_bias"],
@@ -614,6 +625,15 @@ class Estimator:
                 return True
         return False
 
+    def _before_anomaly(self) -> _Last:
+        """The newest state older than ``recovery.lookback_s`` before the diverged one: a
+        burst of bad data is usually fused for a keyframe or two before a limit trips."""
+        latest = self._last
+        assert latest is not None
+        limit = latest.t_ns - int(self.cfg["recovery.lookback_s"] * 1e9)
+        older = [state for state in self._history if state.t_ns <= limit]
+        return older[-1] if older else (self._history[0] if self._history else latest)
+
     def _recover(self, frame: FeatureFrame, why: str, start: float,
                  gap_s: float = 0.0) -> KeyframeOutput | None:
         """Rebuild the graph at ``frame`` from the last good state, propagated by the IMU.
@@ -626,12 +646,12 @@ class Estimator:
         comes here too: the motion during the gap is unknown, so the covariance also grows
         by what ``imu.gap_acc_sigma`` and ``imu.gap_gyro_sigma`` allow over it.
         """
-        if gap_s > 0.0:
+        if why.startswith("divergence"):
+            self.stats.divergences += 1
+            good = self._before_anomaly()
+        elif gap_s > 0.0:
             self.stats.imu_gaps += 1
             good = self._last
-        elif why.startswith("divergence"):
-            self.stats.divergences += 1
-            good = self._previous or self._last
         else:
             self.stats.solver_failures += 1
             good = self._last
@@ -639,7 +659,13 @@ class Estimator:
         self.stats.last_error = why
         reason = f"recovering from {why}"
         pose, velocity = good.pose, good.velocity
-        if good.t_ns < frame.t_ns:
+        diverged = why.startswith("divergence")
+        if diverged:
+            # the IMU of the interval is what drove the state away: do not integrate it
+            # again; move at the last good velocity and widen the covariance as for a gap
+            gap_s = (frame.t_ns - good.t_ns) * 1e-9
+            pose = gtsam.Pose3(pose.rotation(), pose.translation() + velocity * gap_s)
+        elif good.t_ns < frame.t_ns:
             ts, acc, gyro = self.imu.window(good.t_ns, frame.t_ns)
             pim = preintegrate(self.pim_params, good.bias, ts, acc, gyro)
             nav = pim.predict(gtsam.NavState(good.pose, good.velocity), good.bias)

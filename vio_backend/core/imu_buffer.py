@@ -24,14 +24,23 @@ class ImuCounters:
     out_of_order_dropped: int = 0  # older than the last cut: already integrated past
     late_accepted: int = 0  # out of order but not yet integrated: inserted in order
     non_finite: int = 0
+    implausible: int = 0  # beyond the sensor's range: a glitch, not motion
+
+
+def _beyond(v: np.ndarray, limit: float) -> bool:
+    """|v| > limit, without overflowing on absurd values (a corrupt message)."""
+    return bool(np.abs(v).max() > limit or np.linalg.norm(v) > limit)
 
 
 class ImuBuffer:
     """Samples sorted by stamp; late samples are accepted while they are still ahead of
     the last cut (they have not been integrated yet), and dropped otherwise."""
 
-    def __init__(self, retain_ns: int = 0) -> None:
+    def __init__(self, retain_ns: int = 0, max_acc: float = np.inf,
+                 max_gyro: float = np.inf) -> None:
         self.retain_ns = retain_ns  # history kept behind the last cut (rest detection)
+        self.max_acc = max_acc
+        self.max_gyro = max_gyro
         self._t: list[int] = []
         self._acc: list[np.ndarray] = []
         self._gyro: list[np.ndarray] = []
@@ -55,6 +64,9 @@ class ImuBuffer:
         gyro = np.asarray(sample.gyro, dtype=float)
         if not (np.all(np.isfinite(acc)) and np.all(np.isfinite(gyro))):
             self.counters.non_finite += 1
+            return False
+        if _beyond(acc, self.max_acc) or _beyond(gyro, self.max_gyro):
+            self.counters.implausible += 1
             return False
         t = int(sample.t_ns)
         if self._consumed_until is not None and t <= self._consumed_until:
@@ -138,5 +150,5 @@ class ImuBuffer:
     def clear(self) -> None:
         """Forget every sample (a reset); the refusal counters are kept."""
         counters = self.counters
-        self.__init__(self.retain_ns)
+        self.__init__(self.retain_ns, self.max_acc, self.max_gyro)
         self.counters = counters
