@@ -15,6 +15,7 @@ vio_backend:
       rate_hz: 200.0
       max_gap_s: 0.05
       max_acc: 80.0
+      max_platform_acc: 30.0
       max_gyro: 15.0
       gap_acc_sigma: 2.0
       gap_gyro_sigma: 0.5

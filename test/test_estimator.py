@@ -1,4 +1,5 @@
 """The estimator on synthetic recordings with known truth (no bag, no messages)."""
+import gtsam
 import numpy as np
 import pytest
 
@@ -150,3 +151,40 @@ def test_sixty_second_room_trajectory_within_5_cm():
     result = ate(trajectory_of(feed.run(estimator, recording)), recording.groundtruth)
     assert estimator.stats.solver_failures == 0
     assert result.rmse_m <= 0.05
+
+
+class DivergingOnce(FailingOnce):
+    """An iSAM2 backend whose n-th solution puts the newest velocity at 30 m/s."""
+
+    def update(self, factors, values, timestamps, remove):
+        FailingOnce.updates += 1
+        slots = self.inner.update(factors, values, timestamps, remove)
+        self.bad = FailingOnce.updates == self.fail_at
+        self.newest = max((k for k in values.keys() if gtsam.Symbol(k).chr() == ord("v")),
+                          default=None)
+        return slots
+
+    @property
+    def estimate(self):
+        estimate = self.inner.estimate
+        if getattr(self, "bad", False) and self.newest is not None:
+            estimate = gtsam.Values(estimate)
+            estimate.update(self.newest, np.array([30.0, 0.0, 0.0]))
+        return estimate
+
+
+def test_divergence_is_detected_counted_and_recovered_from_before_it(room_30s):
+    recording, _, clean = room_30s
+    FailingOnce.updates = 0
+    estimator = Estimator(CFG, backend_factory=lambda cfg: DivergingOnce(cfg, fail_at=120))
+    outputs = feed.run(estimator, recording)
+    assert estimator.stats.divergences == 1
+    assert estimator.stats.last_error.startswith("divergence: ")
+    states = [o.state for o in outputs]
+    first = states.index(TrackingState.RECOVERING)
+    assert all(s == TrackingState.RECOVERING for s in states[first:first + 3])
+    assert estimator.state == TrackingState.TRACKING
+    assert max(np.linalg.norm(o.estimate.v_W) for o in outputs) < 3.0  # 30 m/s never published
+    # the restart bridges the 0.5 s look-back at constant velocity and drops the tracks:
+    # a few centimetres more than the clean run's 2 cm, not metres
+    assert ate(trajectory_of(outputs), recording.groundtruth).rmse_m < 0.2

@@ -90,8 +90,9 @@ FILE_FAULTS = ("truncate", "corrupt")
 DATA_FAULTS = tuple(f for f in FAULTS if f not in FILE_FAULTS)
 RECOVERING_FAULTS = ("imu-gap", "camera-blackout", "imu-spike", "imu-spike-plausible")
 # (time-jump: own test). "imu-spike" (+60 m/s^2 on every axis, |a| ~ 110) is beyond the
-# sensor's range and refused sample by sample, so it becomes an IMU gap; the plausible one
-# (+25, |a| ~ 47) is accepted and must be caught as divergence.
+# sensor's range and refused sample by sample; the plausible one (+25, |a| ~ 47, within
+# range) is refused as a burst no airframe flies (imu.max_platform_acc). Either way what
+# is left is an IMU gap. The divergence checks themselves are tested in test_estimator.
 
 
 def fault_args(fault: str, source: Source, seed: int) -> tuple[str, ...]:
@@ -142,14 +143,8 @@ CASES = [Case(f, s, seed) for f in FAULTS for s in SOURCES for seed in SEEDS]
 
 # Cases the estimator does not pass yet: (test, case) -> what it does wrong, as observed.
 # strict: a fix turns them into failures, so a mark cannot outlive its bug.
-PLAUSIBLE_SPIKE = ("+25 m/s^2 on every axis for 0.3 s passes the per-sample range check; "
-                   "the divergence checks catch it a keyframe late and the restart, from "
-                   "0.5 s before, meets the rest of the burst: ATE 0.3-12.7 m")
 XFAIL: dict[tuple[str, str], str] = {
-    **{(test, f"imu-spike-plausible-{source.name}-seed{seed}"): PLAUSIBLE_SPIKE
-       for test in ("ate",) for source in SOURCES for seed in SEEDS},
-    **{("recovery", f"imu-spike-plausible-bundled-seed{seed}"): PLAUSIBLE_SPIKE
-       for seed in SEEDS},
+
     ("ate", "imu-nan-bundled-seed1"): "36 NaN IMU samples dropped after 22 s: ATE 0.0893 m "
                                       "vs clean 0.0628 m (1.42x > 1.1x)",
     ("ate", "feature-nan-bundled-seed1"): "1 % of the features (NaN) dropped after 22 s: ATE "
@@ -692,32 +687,16 @@ def test_time_jump_resets_and_reinitializes(matrix: Matrix, case: Case):
     assert second_ate <= 1.1 * clean_ate
 
 
-@pytest.mark.parametrize("case", cases("implausible", ("imu-spike",)))
-def test_samples_beyond_the_sensor_range_are_refused(matrix: Matrix, case: Case):
-    """A burst beyond the IMU's range is refused sample by sample and counted; what is
-    left is an IMU gap, recovered as one (the recovery and ATE tests check that)."""
+@pytest.mark.parametrize("case", cases("implausible", ("imu-spike", "imu-spike-plausible")))
+def test_absurd_imu_bursts_are_refused(matrix: Matrix, case: Case):
+    """A burst beyond the IMU's range, or within it but beyond what the airframe can do,
+    is refused and counted; what is left is an IMU gap, recovered as one (the recovery and
+    ATE tests check that) before the burst can drive the estimate away."""
     run, _ = matrix.case(case)
     state = run.metrics["final_state"]
     assert state["imu_buffer"]["implausible"] >= 50  # 0.3 s at 200 Hz, a few lost at cuts
     assert state["estimator"]["imu_gaps"] >= 1
     assert state["estimator"]["divergences"] == 0
-
-
-@pytest.mark.parametrize("case", cases("divergence", ("imu-spike-plausible",)))
-def test_divergence_is_detected_and_recovered(matrix: Matrix, case: Case):
-    """Absurd accelerations: detected and counted, RECOVERING (ERROR in diagnostics)
-    while recovering, and afterwards a physically possible state again."""
-    run, _ = matrix.case(case)
-    end = fault_end_s(run)
-    estimator = run.metrics["final_state"]["estimator"]
-    assert estimator["divergences"] >= 1
-    begin = run.truth["faults"][0]["interval_s"][0]
-    after = [(t, o) for t, o in stream_times(run) if t >= begin]
-    assert any(o.state == TrackingState.RECOVERING for _, o in after)
-    settled = settled_tracking_s(stream_times(run), end)
-    assert settled is not None
-    speeds = [np.linalg.norm(o.estimate.v_W) for t, o in after if t >= settled]
-    assert max(speeds) < CFG["recovery.max_speed"]
 
 
 # --------------------------------------------------------------------------- bad bags

@@ -52,3 +52,26 @@ def test_duplicates_non_finite_and_late_samples():
     assert buf.counters.late_accepted == 1
     assert buf.counters.out_of_order_dropped == 1
     assert buf.covers(20 * MS) and not buf.covers(21 * MS)
+
+
+def test_a_sustained_burst_within_range_is_refused_with_its_start():
+    """Each reading is within the sensor's range, but 50 ms of them average to 4 g more
+    than gravity: the burst, including its first samples already buffered, goes."""
+    buf = ImuBuffer(max_acc=80.0, max_platform_acc=30.0, gravity=9.81, window=10)
+    for i in range(40):
+        burst = 20 <= i < 30
+        acc = np.array([9.81 + (40.0 if burst else 0.3 * (-1) ** i), 0.0, 0.0])
+        buf.add(ImuSample(i * 5 * MS, acc, np.zeros(3)))
+    t, acc, _ = buf.window(0, 39 * 5 * MS)
+    assert np.abs(acc[:, 0] - 9.81).max() < 1.0  # no burst sample is left
+    assert buf.counters.implausible >= 10
+    assert buf.spacing_at(25 * 5 * MS) >= 10 * 5 * MS  # a gap where the burst was
+
+
+def test_vibration_is_not_a_burst():
+    rng = np.random.default_rng(0)
+    buf = ImuBuffer(max_acc=80.0, max_platform_acc=30.0, gravity=9.81, window=10)
+    for i in range(400):  # rotor vibration as on EuRoC's V1_01: ~1 m/s^2 per axis, peaks 10
+        acc = np.array([9.81, 0.0, 0.0]) + rng.normal(0, 1.0, 3) + (10.0 if i % 37 == 0 else 0)
+        assert buf.add(ImuSample(i * 5 * MS, acc, np.zeros(3)))
+    assert buf.counters.implausible == 0

@@ -77,6 +77,9 @@ PARAMETERS: tuple[ParamSpec, ...] = (
        min=0.0),
     _p("imu.max_acc", 80.0, "Samples whose specific force exceeds this are glitches and are "
        "refused (the ADIS16448 saturates at 176) [m/s^2].", min=0.0),
+    _p("imu.max_platform_acc", 30.0, "The mean specific force over 50 ms departs from gravity by "
+       "less than this on the airframe; a longer burst is refused as a glitch [m/s^2].",
+       min=0.0),
     _p("imu.max_gyro", 15.0, "Samples whose rate exceeds this are refused [rad/s].", min=0.0),
     _p("imu.gap_acc_sigma", 2.0, "Unknown acceleration assumed during an IMU gap [m/s^2].",
        min=0.0),

@@ -122,7 +122,10 @@ class Estimator:
         self.cfg = cfg
         self._backend_factory = backend_factory or default_backend_factory
         self.imu = ImuBuffer(retain_ns=int(cfg["init.rest_window_s"] * 1e9),
-                             max_acc=cfg["imu.max_acc"], max_gyro=cfg["imu.max_gyro"])
+                             max_acc=cfg["imu.max_acc"], max_gyro=cfg["imu.max_gyro"],
+                             max_platform_acc=cfg["imu.max_platform_acc"],
+                             gravity=cfg["imu.gravity"],
+                             window=max(2, round(0.05 * cfg["imu.rate_hz"])))
         self.rest = RestDetector(cfg)
         self.policy = KeyframePolicy(cfg)
         self.tracks = TrackManager(cfg["tracks.max_observations"])

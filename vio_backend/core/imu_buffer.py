@@ -9,6 +9,7 @@ stamps are dropped here, at the door.
 from __future__ import annotations
 
 import bisect
+from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
@@ -37,10 +38,14 @@ class ImuBuffer:
     the last cut (they have not been integrated yet), and dropped otherwise."""
 
     def __init__(self, retain_ns: int = 0, max_acc: float = np.inf,
-                 max_gyro: float = np.inf) -> None:
+                 max_gyro: float = np.inf, max_platform_acc: float = np.inf,
+                 gravity: float = 9.81, window: int = 10) -> None:
         self.retain_ns = retain_ns  # history kept behind the last cut (rest detection)
         self.max_acc = max_acc
         self.max_gyro = max_gyro
+        self.max_platform_acc = max_platform_acc
+        self.gravity = gravity
+        self._received: deque[tuple[int, np.ndarray]] = deque(maxlen=window)
         self._t: list[int] = []
         self._acc: list[np.ndarray] = []
         self._gyro: list[np.ndarray] = []
@@ -68,6 +73,8 @@ class ImuBuffer:
         if _beyond(acc, self.max_acc) or _beyond(gyro, self.max_gyro):
             self.counters.implausible += 1
             return False
+        if self._sustained_burst(int(sample.t_ns), acc):
+            return False
         t = int(sample.t_ns)
         if self._consumed_until is not None and t <= self._consumed_until:
             self.counters.out_of_order_dropped += 1
@@ -85,6 +92,25 @@ class ImuBuffer:
         self._t.insert(i, t)
         self._acc.insert(i, acc)
         self._gyro.insert(i, gyro)
+        return True
+
+    def _sustained_burst(self, t: int, acc: np.ndarray) -> bool:
+        """A burst of readings each within range but together not a motion: the mean
+        specific force over the last few samples (vibration averages out) departs from
+        gravity by more than any airframe accelerates. The burst's samples still in the
+        buffer are taken out with it, so what is left is an IMU gap."""
+        self._received.append((t, acc))
+        if len(self._received) < self._received.maxlen or not np.isfinite(self.max_platform_acc):
+            return False
+        mean = np.mean([a for _, a in self._received], axis=0)
+        if abs(np.linalg.norm(mean) - self.gravity) <= self.max_platform_acc:
+            return False
+        first = self._received[0][0]
+        if self._consumed_until is not None:
+            first = max(first, self._consumed_until + 1)
+        lo = bisect.bisect_left(self._t, first)
+        self.counters.implausible += 1 + len(self._t) - lo
+        del self._t[lo:], self._acc[lo:], self._gyro[lo:]
         return True
 
     def covers(self, t_ns: int) -> bool:
@@ -150,5 +176,6 @@ class ImuBuffer:
     def clear(self) -> None:
         """Forget every sample (a reset); the refusal counters are kept."""
         counters = self.counters
-        self.__init__(self.retain_ns, self.max_acc, self.max_gyro)
+        self.__init__(self.retain_ns, self.max_acc, self.max_gyro, self.max_platform_acc,
+                      self.gravity, self._received.maxlen)
         self.counters = counters
