@@ -13,6 +13,7 @@ vio_backend:
       integration_sigma: 0.0001
       gravity: 9.81
       rate_hz: 200.0
+      reorder_window_s: 0.05
       max_gap_s: 0.05
       max_acc: 80.0
       max_platform_acc: 30.0

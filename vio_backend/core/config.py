@@ -72,6 +72,9 @@ PARAMETERS: tuple[ParamSpec, ...] = (
        min=9.0, max=10.5),
     _p("imu.rate_hz", 200.0, "Nominal IMU rate [Hz], used to size buffers and detect gaps.",
        min=1.0, max=10000.0),
+    _p("imu.reorder_window_s", 0.05, "An image is processed once the IMU is this far past it, "
+       "so samples arriving up to this late are put back in order instead of refused [s].",
+       min=0.0, max=1.0),
     _p("imu.max_gap_s", 0.05, "An IMU gap longer than this restarts the graph from the "
        "IMU-propagated state, its covariance grown by the gap (see imu.gap_*_sigma).",
        min=0.0),

@@ -145,6 +145,7 @@ class Estimator:
         self._next_index = 0
         self._remove_next: list[int] = []
         self._rest_window_ns = int(cfg["init.rest_window_s"] * 1e9)
+        self._reorder_ns = int(cfg["imu.reorder_window_s"] * 1e9)
         gyro_var = (cfg["imu.noise_inflation"] * cfg["imu.gyroscope_noise_density"]) ** 2
         self._gyro_rate_var = gyro_var * cfg["imu.rate_hz"]
 
@@ -196,7 +197,9 @@ class Estimator:
     # ------------------------------------------------------------------ processing
     def _drain(self) -> list[KeyframeOutput]:
         out: list[KeyframeOutput] = []
-        while self._pending and self.imu.covers(self._pending[0].t_ns):
+        # an image waits until the IMU is this far past it, so samples that arrive up to
+        # that late are still put in order before its interval is integrated
+        while self._pending and self.imu.covers(self._pending[0].t_ns + self._reorder_ns):
             result = self._process(self._pending.popleft())
             if result is not None:
                 out.append(result)
