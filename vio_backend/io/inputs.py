@@ -98,15 +98,15 @@ class InputAdapter:
         outputs = self.estimator.add_imu(sample)
         if self._imu_refusals() > refused_before:
             self.counters.imu_refused += 1
-            self._warn("imu", sample.t_ns, "IMU sample refused (non-finite, repeated or too "
-                       f"late); {self.counters.imu_refused} so far")
+            self._warn("imu", sample.t_ns, "IMU sample refused (non-finite, beyond range, "
+                       f"repeated or too late); {self.counters.imu_refused} so far")
         elif self._last_imu_ns is None or sample.t_ns > self._last_imu_ns:
             self._last_imu_ns = sample.t_ns
         return outputs
 
     def _imu_refusals(self) -> int:
         c = self.estimator.imu.counters
-        return c.duplicates + c.non_finite + c.out_of_order_dropped
+        return c.duplicates + c.non_finite + c.implausible + c.out_of_order_dropped
 
     def on_features(self, msg: Any) -> list[KeyframeOutput]:
         self.counters.feature_messages += 1
