@@ -15,6 +15,7 @@ vio_backend:
       rate_hz: 200.0
       reorder_window_s: 0.05
       max_gap_s: 0.05
+      max_bridge_s: 1.5
       max_acc: 80.0
       max_platform_acc: 30.0
       max_gyro: 15.0

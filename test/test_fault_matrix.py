@@ -147,9 +147,6 @@ XFAIL: dict[tuple[str, str], str] = {
     ("ate", "imu-nan-bundled-seed1"): "36 NaN IMU samples (1 %) dropped after 22 s: ATE "
                                       "0.0893 m vs clean 0.0628 m (1.42x > 1.3x); seed 2 "
                                       "1.08x: the estimator's run-to-run sensitivity",
-    ("ate", "imu-gap-synthetic-seed1"): "a 0.1 s IMU gap restarts the graph without its "
-                                        "tracks: ATE 0.0351 m vs clean 0.0222 m (+13 mm > "
-                                        "the 10 mm allowed)",
 }
 
 
@@ -609,8 +606,9 @@ def test_imu_gap_is_bridged_and_says_so(matrix: Matrix, case: Case):
     record = run.truth["faults"][0]
     duration = record["interval_s"][1] - record["interval_s"][0]
     estimator = run.metrics["final_state"]["estimator"]
-    assert estimator["imu_gaps"] == 1
-    said = [o.reason for o in run.outputs if "IMU gap of" in o.reason]
+    # every gap of the matrix (up to 1 s) is within imu.max_bridge_s: no restart
+    assert estimator["imu_gaps"] == 1 and estimator["imu_gap_restarts"] == 0
+    said = [o.reason for o in run.outputs if o.reason.startswith("bridged an IMU gap of")]
     assert said, "no keyframe says it bridged an IMU gap"
     seconds = float(said[0].split("IMU gap of ")[1].split()[0])
     assert abs(seconds - duration) <= 0.02

@@ -5,7 +5,7 @@ import pytest
 
 from vio_backend.core.config import Config
 from vio_backend.core.imu_buffer import ImuBuffer
-from vio_backend.core.preintegration import make_params, preintegrate
+from vio_backend.core.preintegration import bridge_params, make_params, preintegrate
 from vio_backend.core.types import ImuSample
 from vio_backend.sim.imu import ImuNoise, synthesize_imu
 from vio_backend.sim.trajectory import MotionSpec, SyntheticTrajectory, regular_stamps
@@ -54,3 +54,31 @@ def test_noise_free_preintegration_over_one_second_is_within_a_millimetre(t_star
     dR = gtsam.Rot3.Logmap(gtsam.Rot3(truth.R_WB[1].T @ predicted.pose().rotation().matrix()))
     assert np.linalg.norm(dR) < 1e-4
     assert pim.deltaTij() == pytest.approx(1.0, abs=1e-12)
+
+
+@pytest.mark.parametrize("gap_s", [0.2, 0.8])
+def test_a_bridged_gap_adds_its_unknown_motion_to_the_factor_covariance(gap_s):
+    """Across an IMU gap of T s the factor's velocity variance grows by (σ_a·T)² and its
+    rotation variance by (σ_ω·T)², whatever the length of the keyframe interval around
+    the gap (the extra noise is spread over the interval)."""
+    traj = SyntheticTrajectory(MotionSpec())
+    t0 = traj.t0_ns + 10 * 10**9
+    stamps = regular_stamps(t0, t0 + 2 * 10**9, 200.0)
+    imu = synthesize_imu(traj, stamps, ImuNoise.none(), np.random.default_rng(0),
+                         (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), 9.81)
+    gap_start = stamps[40]
+    keep = (stamps <= gap_start) | (stamps >= gap_start + int(gap_s * 1e9))
+    t, acc, gyro = imu.t_ns[keep], imu.acc[keep], imu.gyro[keep]
+    measured_gap = float(np.diff(t).max()) * 1e-9
+    interval = (t[-1] - t[0]) * 1e-9
+    bias = gtsam.imuBias.ConstantBias()
+    plain = preintegrate(make_params(CFG), bias, t, acc, gyro).preintMeasCov()
+    for acc_sigma, gyro_sigma, block, sigma in ((2.0, 0.0, slice(6, 9), 2.0),
+                                                (0.0, 0.5, slice(0, 3), 0.5)):
+        cfg = CFG.with_values({"imu.gap_acc_sigma": acc_sigma, "imu.gap_gyro_sigma": gyro_sigma})
+        params = bridge_params(cfg, interval, measured_gap)
+        bridged = preintegrate(params, bias, t, acc, gyro).preintMeasCov()
+        added = np.diag(bridged - plain)[block]
+        print(f"gap {measured_gap:.3f} s in {interval:.3f} s: added σ {np.sqrt(added)}")
+        # rotation: within 10 %, the right Jacobian of the rotation during the interval
+        assert np.allclose(np.sqrt(added), sigma * measured_gap, rtol=0.1)

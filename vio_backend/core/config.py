@@ -75,9 +75,12 @@ PARAMETERS: tuple[ParamSpec, ...] = (
     _p("imu.reorder_window_s", 0.05, "An image is processed once the IMU is this far past it, "
        "so samples arriving up to this late are put back in order instead of refused [s].",
        min=0.0, max=1.0),
-    _p("imu.max_gap_s", 0.05, "An IMU gap longer than this restarts the graph from the "
-       "IMU-propagated state, its covariance grown by the gap (see imu.gap_*_sigma).",
-       min=0.0),
+    _p("imu.max_gap_s", 0.05, "An IMU gap longer than this is bridged (see imu.max_bridge_s) "
+       "instead of integrated as ordinary data [s].", min=0.0),
+    _p("imu.max_bridge_s", 1.5, "An IMU gap up to this long is bridged: the keyframe factor "
+       "across it interpolates the samples on either side, its noise grown by "
+       "imu.gap_*_sigma, and the tracks go on. A longer gap restarts the graph from the "
+       "IMU-propagated state, its covariance grown the same way [s].", min=0.0, max=10.0),
     _p("imu.max_acc", 80.0, "Samples whose specific force exceeds this are glitches and are "
        "refused (the ADIS16448 saturates at 176) [m/s^2].", min=0.0),
     _p("imu.max_platform_acc", 30.0, "The mean specific force over 50 ms departs from gravity by "

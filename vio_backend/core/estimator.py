@@ -29,8 +29,9 @@ from .config import Config
 from .isam2_backend import Isam2Backend, SolverError
 from .keyframes import KeyframeDecision, KeyframePolicy
 from .imu_buffer import ImuBuffer
-from .preintegration import make_params, preintegrate
+from .preintegration import bridge_params, make_params, preintegrate
 from .propagation import ImuPropagator
+from .relocalize import locate
 from .rest import RestDetector, gravity_aligned_rotation
 from .smart_factors import SmartFactorBuilder
 from .tracks import Track, TrackManager
@@ -39,6 +40,9 @@ from .types import FeatureFrame, ImuSample, NavEstimate, TrackingState
 # A new observation of a triangulated track is refused before the solve when it is this
 # many times beyond the gate: the IMU-predicted pose is less certain than a solved one.
 PREDICTION_GATE_FACTOR = 3.0
+# Extra solver iterations for a keyframe that bridges an IMU gap: its prediction can be
+# far off (metres after 1 s), and one Gauss-Newton step leaves the next few keyframes off.
+BRIDGE_ITERATIONS = 4
 # After a recovery the state reads RECOVERING for this many keyframes.
 RECOVERY_KEYFRAMES = 5
 # Without any smart factor in the graph for this long, the estimate is IMU-only: LOST.
@@ -65,7 +69,9 @@ class EstimatorStats:
     frames_in_imu_gaps: int = 0
     solver_failures: int = 0
     divergences: int = 0
-    imu_gaps: int = 0
+    imu_gaps: int = 0  # bridged or restarted
+    imu_gap_restarts: int = 0
+    relocalized: int = 0  # keyframes across a gap started from a PnP fit
     resets: int = 0
     outliers_rejected: int = 0
     zero_velocity_updates: int = 0
@@ -211,7 +217,7 @@ class Estimator:
             return self._try_initialize(frame)
         if self.imu.spacing_at(frame.t_ns) > self.cfg["imu.max_gap_s"] * 1e9:
             self.stats.frames_in_imu_gaps += 1
-            return None  # no IMU around this image: the first image after the gap restarts
+            return None  # no IMU around this image: a keyframe after the gap spans it
         decision = self.policy.decide(frame)
         if not decision.is_keyframe:
             return None
@@ -292,15 +298,22 @@ class Estimator:
         k = self._next_index
         ts, acc, gyro = self.imu.window(last.t_ns, frame.t_ns)
         gap_s = float(np.diff(ts).max()) * 1e-9
-        if gap_s > self.cfg["imu.max_gap_s"]:
-            return self._recover(frame, f"an IMU gap of {gap_s:.2f} s", start, gap_s)
-        pim = preintegrate(self.pim_params, last.bias, ts, acc, gyro)
+        params, bridged = self.pim_params, gap_s > self.cfg["imu.max_gap_s"]
+        if bridged:
+            self.stats.imu_gaps += 1
+            if gap_s > self.cfg["imu.max_bridge_s"]:
+                return self._recover(frame, f"an IMU gap of {gap_s:.2f} s", start, gap_s)
+            params = bridge_params(self.cfg, (frame.t_ns - last.t_ns) * 1e-9, gap_s)
+        pim = preintegrate(params, last.bias, ts, acc, gyro)
         predicted = pim.predict(gtsam.NavState(last.pose, last.velocity), last.bias)
+        pose_k, velocity_k = predicted.pose(), np.asarray(predicted.velocity())
+        if bridged:
+            pose_k, velocity_k = self._relocalized(frame, pose_k, velocity_k, ts)
         factors = gtsam.NonlinearFactorGraph()
         factors.add(gtsam.CombinedImuFactor(X(k - 1), V(k - 1), X(k), V(k), B(k - 1), B(k), pim))
         values = gtsam.Values()
-        values.insert(X(k), predicted.pose())
-        values.insert(V(k), predicted.velocity())
+        values.insert(X(k), pose_k)
+        values.insert(V(k), velocity_k)
         values.insert(B(k), last.bias)
         if self._at_rest(last.t_ns, frame.t_ns, decision):
             self._add_zero_motion(factors, k)
@@ -308,15 +321,18 @@ class Estimator:
         first_smart = factors.size()
         selected = self.tracks.select(frame, self.cfg["tracks.max_features"])
         uv = self.smart.pixels(frame.xy)
-        self._gate_predicted(frame, uv, selected, predicted.pose())
+        if not bridged:  # across a gap the prediction is too uncertain to gate with
+            self._gate_predicted(frame, uv, selected, pose_k)
         ended = self.tracks.observe_keyframe(k, frame, uv, selected)
         stamps = self._stamps(k, frame.t_ns)
-        remove, added = self._track_factor_changes(k, frame.t_ns, ended, predicted.pose(),
+        remove, added = self._track_factor_changes(k, frame.t_ns, ended, pose_k,
                                                    factors, values, stamps)
 
         solve_start = time.perf_counter()
         try:
             slots = self._backend.update(factors, values, stamps, remove)
+            if bridged:  # the prediction across a gap is far off: converge before gating
+                self._backend.refine(BRIDGE_ITERATIONS)
         except SolverError as exc:
             return self._recover(frame, str(exc), start)
         solve_ms = (time.perf_counter() - solve_start) * 1e3
@@ -334,12 +350,43 @@ class Estimator:
         self.policy.accept(frame)
         self._gate_solved([t for t in grown if t.in_graph])
         try:
-            output = self._finish(k, frame.t_ns, start, solve_ms, len(frame), decision.reason)
+            reason = f"bridged an IMU gap of {gap_s:.2f} s" if bridged else decision.reason
+            output = self._finish(k, frame.t_ns, start, solve_ms, len(frame), reason)
         except SolverError as exc:  # the solve worked, its marginal covariance did not
             return self._recover(frame, str(exc), start)
         if self._diverged(output.estimate):
             return self._recover(frame, "divergence: " + self.reason, start)
         return output
+
+    def _relocalized(self, frame: FeatureFrame, pose: gtsam.Pose3, velocity: np.ndarray,
+                     t_ns: np.ndarray) -> tuple[gtsam.Pose3, np.ndarray]:
+        """Initial pose and velocity for a keyframe across an IMU gap: where the points
+        triangulated before the gap say the camera is (PnP), when enough of them agree and
+        the fit is within what the gap allows (3 σ of imu.gap_*_sigma), else the IMU's
+        prediction. The velocity takes the share of the position correction that an
+        acceleration error during the gap would have made: Δv = Δp / (gap/2 + after)."""
+        points, xy = [], []
+        for i, feature in enumerate(frame.ids):
+            track = self.tracks.tracks.get(int(feature))
+            if track is not None and track.point_W is not None:
+                points.append(track.point_W)
+                xy.append(frame.xy[i])
+        threshold = self.cfg["tracks.outlier_gate_sigma"] * self.smart.sigma / self.smart.K.fx()
+        found = locate(np.asarray(points).reshape(-1, 3), np.asarray(xy).reshape(-1, 2),
+                       self.smart.T_BC, pose, threshold)
+        if found is None:
+            return pose, velocity
+        located, _ = found
+        steps = np.diff(t_ns) * 1e-9
+        gap = float(steps.max())
+        after = float(steps[int(np.argmax(steps)) + 1:].sum())
+        shift = located.translation() - pose.translation()
+        turn = np.linalg.norm(gtsam.Rot3.Logmap(pose.rotation().between(located.rotation())))
+        if (np.linalg.norm(shift) > 3.0 * self.cfg["imu.gap_acc_sigma"] * gap * (0.5 * gap + after)
+                or turn > 3.0 * self.cfg["imu.gap_gyro_sigma"] * gap):
+            return pose, velocity
+        self.stats.relocalized += 1
+        return located, velocity + shift / (0.5 * gap + after)
 
     def _at_rest(self, t0_ns: int, t1_ns: int, decision: KeyframeDecision) -> bool:
         """Rest over the keyframe interval: IMU window statistics at rest, the interval's own
@@ -648,15 +695,16 @@ class Estimator:
         marginal inflated (and bounded, so repeated failures cannot compound). Tracks start
         afresh: their old observations refer to keyframes of the old graph. If even the
         rebuilt graph cannot be solved, the propagated state is kept and the next keyframe
-        tries again, so the estimate is never dropped. An IMU gap of ``gap_s`` seconds
-        comes here too: the motion during the gap is unknown, so the covariance also grows
-        by what ``imu.gap_acc_sigma`` and ``imu.gap_gyro_sigma`` allow over it.
+        tries again, so the estimate is never dropped. An IMU gap of ``gap_s`` seconds,
+        too long to bridge, comes here too: the motion during the gap is unknown, so the
+        covariance also grows by what ``imu.gap_acc_sigma`` and ``imu.gap_gyro_sigma``
+        allow over it.
         """
         if why.startswith("divergence"):
             self.stats.divergences += 1
             good = self._before_anomaly()
         elif gap_s > 0.0:
-            self.stats.imu_gaps += 1
+            self.stats.imu_gap_restarts += 1
             good = self._last
         else:
             self.stats.solver_failures += 1

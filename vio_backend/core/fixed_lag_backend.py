@@ -120,6 +120,14 @@ class FixedLagBackend:
             raise SolverError(first_sentence(exc)) from exc
         return slots
 
+    def refine(self, iterations: int) -> None:
+        """Up to ``iterations`` more Levenberg-Marquardt steps on the window as it is."""
+        try:
+            self._optimize(iterations)
+            self._estimate = self._evaluation_point()
+        except (RuntimeError, ValueError) as exc:
+            raise SolverError(first_sentence(exc)) from exc
+
     @property
     def estimate(self) -> gtsam.Values:
         return self._estimate
@@ -185,12 +193,12 @@ class FixedLagBackend:
             held.insert(key, d)
         return _retract_some(self._theta, held)
 
-    def _optimize(self) -> None:
+    def _optimize(self, iterations: int | None = None) -> None:
         """Gauss-Newton over the window, damped (Levenberg-Marquardt) only when a step
         would increase the error. The last linear system is kept for the covariance."""
         graph = self._graph()
         error = graph.error(self._evaluation_point())
-        for _ in range(self.max_iterations):
+        for _ in range(iterations or self.max_iterations):
             linear = graph.linearize(self._theta)
             self._linear = linear
             lam = 0.0

@@ -62,6 +62,16 @@ class Isam2Backend:
             raise SolverError(first_sentence(exc)) from exc
         return list(result.getNewFactorsIndices())
 
+    def refine(self, iterations: int) -> None:
+        """More Gauss-Newton steps on the graph as it is: iSAM2 takes one per update,
+        which a keyframe far from its prediction (after an IMU gap) needs several of."""
+        try:
+            for _ in range(iterations):
+                self.isam.update()
+            self._estimate = self.isam.calculateEstimate()
+        except (RuntimeError, ValueError) as exc:
+            raise SolverError(first_sentence(exc)) from exc
+
     @property
     def estimate(self) -> gtsam.Values:
         return self._estimate

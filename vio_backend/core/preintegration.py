@@ -27,6 +27,27 @@ def make_params(cfg: Config) -> gtsam.PreintegrationCombinedParams:
     return p
 
 
+def bridge_params(cfg: Config, interval_s: float,
+                  gap_s: float) -> gtsam.PreintegrationCombinedParams:
+    """Parameters for a keyframe interval of ``interval_s`` that holds an IMU gap of
+    ``gap_s``: the motion inside the gap is unknown, up to ``imu.gap_acc_sigma`` of
+    acceleration and ``imu.gap_gyro_sigma`` of rotation rate.
+
+    One set of parameters serves the whole interval, so the extra white noise is spread
+    over it: a density d over T adds d²·T to the velocity variance, and d² =
+    σ²·gap²/T makes that (σ·gap)², the gap's own share. The samples on both sides of the
+    gap are measured and keep their own noise.
+    """
+    p = make_params(cfg)
+    spread = gap_s**2 / max(interval_s, gap_s)
+    eye = np.eye(3)
+    p.setAccelerometerCovariance(p.getAccelerometerCovariance()
+                                 + cfg["imu.gap_acc_sigma"] ** 2 * spread * eye)
+    p.setGyroscopeCovariance(p.getGyroscopeCovariance()
+                             + cfg["imu.gap_gyro_sigma"] ** 2 * spread * eye)
+    return p
+
+
 def integrate(pim: gtsam.PreintegratedCombinedMeasurements, t_ns: np.ndarray,
               acc: np.ndarray, gyro: np.ndarray) -> None:
     """Add the samples of one window (as returned by ``ImuBuffer.window``) to ``pim``.
