@@ -283,6 +283,9 @@ class NodeLogic:
             ("resets", stats.resets),
             ("outliers_rejected", stats.outliers_rejected),
             ("zero_velocity_updates", stats.zero_velocity_updates),
+            # the estimator's answer to IMU gaps: bridged (tracks kept) or restarted
+            ("imu_gaps_bridged", stats.imu_gaps - stats.imu_gap_restarts),
+            ("imu_gap_restarts", stats.imu_gap_restarts),
             ("imu_messages", inputs.imu_messages),
             ("feature_messages", inputs.feature_messages),
             ("imu_samples_missing", self.gaps.missing),
