@@ -124,25 +124,25 @@ def _watched_run(cfg):
     estimator = Estimator(cfg)
     seen_in_prior: set[tuple[int, int]] = set()
     violations: list[tuple[int, int]] = []
-    restart = estimator._restart_folded_tracks
+    restart = estimator.vision.restart_folded
 
-    def watching_restart(touched):
-        folded = estimator._backend.folded_slots
-        for track in [*estimator.tracks.tracks.values(), *touched]:
+    def watching_restart(backend, touched):
+        folded = backend.folded_slots
+        for track in [*estimator.vision.tracks.tracks.values(), *touched]:
             if track.landmark is not None:
                 seen_in_prior.update((track.track_id, kf) for kf, slot in track.obs_slots.items()
                                      if slot in folded)
             elif track.in_graph and track.slot in folded:
                 seen_in_prior.update((track.track_id, kf) for kf in track.keyframes)
-        restart(touched)
+        restart(backend, touched)
 
-    estimator._restart_folded_tracks = watching_restart
+    estimator.vision.restart_folded = watching_restart
     outputs = []
     for event in feed.events(recording):
         new = estimator.add_imu(event) if hasattr(event, "acc") else estimator.add_features(event)
         outputs += new
         if new:
-            for track in estimator.tracks.in_graph():
+            for track in estimator.vision.tracks.in_graph():
                 live = track.obs_slots if track.landmark is not None else track.keyframes
                 violations += [(track.track_id, kf) for kf in live
                                if (track.track_id, kf) in seen_in_prior]

@@ -33,13 +33,9 @@ from .preintegration import bridge_params, make_params, preintegrate
 from .propagation import ImuPropagator
 from .relocalize import locate
 from .rest import RestDetector, gravity_aligned_rotation
-from .smart_factors import SmartFactorBuilder
-from .tracks import Track, TrackManager
-from .types import FeatureFrame, ImuSample, NavEstimate, TrackingState
+from .track_factors import TrackFactors
+from .types import EstimatorStats, FeatureFrame, ImuSample, NavEstimate, TrackingState
 
-# A new observation of a triangulated track is refused before the solve when it is this
-# many times beyond the gate: the IMU-predicted pose is less certain than a solved one.
-PREDICTION_GATE_FACTOR = 3.0
 # Extra solver iterations for a keyframe that bridges an IMU gap: its prediction can be
 # far off (metres after 1 s), and one Gauss-Newton step leaves the next few keyframes off.
 BRIDGE_ITERATIONS = 4
@@ -56,30 +52,6 @@ RECOVERY_POSE_SIGMAS = (np.r_[np.full(3, 1e-3), np.full(3, 1e-2)],
                         np.r_[np.full(3, 0.05), np.full(3, 0.1)])
 RECOVERY_VELOCITY_SIGMAS = (np.full(3, 0.01), np.full(3, 0.3))
 RECOVERY_BIAS_INFLATION = 2.0
-
-
-@dataclass
-class EstimatorStats:
-    """Counters for diagnostics and metrics; they survive resets."""
-
-    keyframes: int = 0
-    frames: int = 0
-    frames_waiting_for_imu: int = 0
-    frames_without_features: int = 0
-    frames_in_imu_gaps: int = 0
-    solver_failures: int = 0
-    divergences: int = 0
-    imu_gaps: int = 0  # bridged or restarted
-    imu_gap_restarts: int = 0
-    relocalized: int = 0  # keyframes across a gap started from a PnP fit
-    resets: int = 0
-    outliers_rejected: int = 0
-    zero_velocity_updates: int = 0
-    tracks_restarted: int = 0
-    tracks_to_landmarks: int = 0
-    tracks_in_graph: int = 0
-    last_solve_ms: float = 0.0
-    last_error: str = ""
 
 
 @dataclass(frozen=True)
@@ -134,11 +106,10 @@ class Estimator:
                              window=max(2, round(0.05 * cfg["imu.rate_hz"])))
         self.rest = RestDetector(cfg)
         self.policy = KeyframePolicy(cfg)
-        self.tracks = TrackManager(cfg["tracks.max_observations"])
-        self.smart = SmartFactorBuilder(cfg)
         self.pim_params = make_params(cfg)
         self.propagator = ImuPropagator(self.pim_params)
         self.stats = EstimatorStats()
+        self.vision = TrackFactors(cfg, self.stats)
         self.state = TrackingState.WAITING_FOR_REST
         self.reason = "no IMU data yet"
         self._pending: deque[FeatureFrame] = deque()
@@ -149,7 +120,6 @@ class Estimator:
         self._recovered_at = -1
         self._last_vision_ns: int | None = None
         self._next_index = 0
-        self._remove_next: list[int] = []
         self._rest_window_ns = int(cfg["init.rest_window_s"] * 1e9)
         self._reorder_ns = int(cfg["imu.reorder_window_s"] * 1e9)
         gyro_var = (cfg["imu.noise_inflation"] * cfg["imu.gyroscope_noise_density"]) ** 2
@@ -175,7 +145,7 @@ class Estimator:
         """Forget everything and wait for rest again (time jumped back, or a user asked)."""
         self.stats.resets += 1
         self.imu.clear()
-        self.tracks.clear()
+        self.vision.clear()
         self.policy.reset()
         self._pending.clear()
         self._backend = None
@@ -183,7 +153,6 @@ class Estimator:
         self._previous = None
         self._history.clear()
         self._last_vision_ns = None
-        self._remove_next = []
         self.state = TrackingState.WAITING_FOR_REST
         self.reason = reason
 
@@ -279,8 +248,7 @@ class Estimator:
         self._backend.update(factors, values, self._stamps(k, state.t_ns), [])
         if frame is not None:
             self.policy.accept(frame)
-            selected = self.tracks.select(frame, self.cfg["tracks.max_features"])
-            self.tracks.observe_keyframe(k, frame, self.smart.pixels(frame.xy), selected)
+            self.vision.observe(k, frame)
         features = len(frame) if frame is not None else 0
         return self._finish(k, state.t_ns, start, 0.0, features, reason)
 
@@ -319,14 +287,11 @@ class Estimator:
             self._add_zero_motion(factors, k)
 
         first_smart = factors.size()
-        selected = self.tracks.select(frame, self.cfg["tracks.max_features"])
-        uv = self.smart.pixels(frame.xy)
-        if not bridged:  # across a gap the prediction is too uncertain to gate with
-            self._gate_predicted(frame, uv, selected, pose_k)
-        ended = self.tracks.observe_keyframe(k, frame, uv, selected)
+        # across a gap the prediction is too uncertain to gate new observations with
+        ended = self.vision.observe(k, frame, pose=None if bridged else pose_k)
         stamps = self._stamps(k, frame.t_ns)
-        remove, added = self._track_factor_changes(k, frame.t_ns, ended, pose_k,
-                                                   factors, values, stamps)
+        remove, added = self.vision.changes(self._backend, k, frame.t_ns, ended, pose_k,
+                                            factors, values, stamps)
 
         solve_start = time.perf_counter()
         try:
@@ -337,18 +302,13 @@ class Estimator:
             return self._recover(frame, str(exc), start)
         solve_ms = (time.perf_counter() - solve_start) * 1e3
         self._next_index += 1
-        self._remove_next = []
-        for (track, kf), slot in zip(added, slots[first_smart:]):
-            if kf is None:
-                track.slot = slot
-            else:
-                track.obs_slots[kf] = slot
-            track.in_graph, track.dirty = True, False
+        self.vision.remove_next = []
+        self.vision.record_slots(added, slots[first_smart:])
         grown = list({id(t): t for t, _ in added}.values())
-        self._restart_folded_tracks(grown)
+        self.vision.restart_folded(self._backend, grown)
         self.imu.consume_until(frame.t_ns)
         self.policy.accept(frame)
-        self._gate_solved([t for t in grown if t.in_graph])
+        self.vision.gate_solved(self._backend, [t for t in grown if t.in_graph])
         try:
             reason = f"bridged an IMU gap of {gap_s:.2f} s" if bridged else decision.reason
             output = self._finish(k, frame.t_ns, start, solve_ms, len(frame), reason)
@@ -365,15 +325,10 @@ class Estimator:
         the fit is within what the gap allows (3 σ of imu.gap_*_sigma), else the IMU's
         prediction. The velocity takes the share of the position correction that an
         acceleration error during the gap would have made: Δv = Δp / (gap/2 + after)."""
-        points, xy = [], []
-        for i, feature in enumerate(frame.ids):
-            track = self.tracks.tracks.get(int(feature))
-            if track is not None and track.point_W is not None:
-                points.append(track.point_W)
-                xy.append(frame.xy[i])
-        threshold = self.cfg["tracks.outlier_gate_sigma"] * self.smart.sigma / self.smart.K.fx()
-        found = locate(np.asarray(points).reshape(-1, 3), np.asarray(xy).reshape(-1, 2),
-                       self.smart.T_BC, pose, threshold)
+        points, xy = self.vision.points_seen(frame)
+        smart = self.vision.smart
+        threshold = self.cfg["tracks.outlier_gate_sigma"] * smart.sigma / smart.K.fx()
+        found = locate(points, xy, smart.T_BC, pose, threshold)
         if found is None:
             return pose, velocity
         located, _ = found
@@ -416,184 +371,6 @@ class Estimator:
                                              gtsam.noiseModel.Diagonal.Sigmas(sigmas)))
         self.stats.zero_velocity_updates += 1
 
-    def _track_factor_changes(self, k: int, t_ns: int, ended: list[Track],
-                              predicted: gtsam.Pose3, factors: gtsam.NonlinearFactorGraph,
-                              values: gtsam.Values, stamps: dict[int, float]
-                              ) -> tuple[list[int], list[tuple[Track, int | None]]]:
-        """Slots to remove, and (track, keyframe) of every factor appended to ``factors``
-        (keyframe None for a smart factor, else the projection factor of that keyframe).
-
-        A smart track in the graph is rebuilt when its observations changed (a new one, or
-        an outlier removed); the old factor goes by slot in the same update. Other tracks
-        join once ``_ready_to_join``. In a fixed-lag window with the 'landmark' edge
-        policy, a smart track about to lose its oldest keyframe to marginalization becomes
-        an explicit landmark first (see ``_to_landmark``); a landmark track then gets one
-        projection factor per new observation. A track that ended keeps its factors.
-        """
-        in_window = self._window_keyframes(k)
-        leaving = self._leaving_keyframes(t_ns)
-        remove = list(self._remove_next)
-        added: list[tuple[Track, int | None]] = []
-        for track in [t for t in ended if t.in_graph] + list(self.tracks.tracks.values()):
-            if track.landmark is not None:
-                if track.keyframes and track.keyframes[-1] == k and k not in track.obs_slots:
-                    factors.add(self.smart.projection(track, -1, track.landmark))
-                    added.append((track, k))
-                    stamps[track.landmark] = t_ns * 1e-9
-                continue
-            if track.in_graph:
-                if leaving and track.point_W is not None and leaving & set(track.keyframes):
-                    remove.append(track.slot)
-                    added += self._to_landmark(track, factors, values, stamps, t_ns)
-                elif track.dirty:
-                    remove.append(track.slot)
-                    if len(track) >= 2:
-                        factors.add(self.smart.build(track))
-                        added.append((track, None))
-                    else:
-                        track.in_graph, track.slot = False, None
-                continue
-            if in_window is not None:
-                track.keep_keyframes(in_window)
-            if not track.ended and self._ready_to_join(track, k, predicted):
-                factors.add(self.smart.build(track))
-                added.append((track, None))
-        return remove, added
-
-    def _to_landmark(self, track: Track, factors: gtsam.NonlinearFactorGraph,
-                     values: gtsam.Values, stamps: dict[int, float],
-                     t_ns: int) -> list[tuple[Track, int | None]]:
-        """Replace a smart factor by an explicit landmark and one projection factor per
-        observation, before its oldest keyframe is marginalized. The marginalization then
-        keeps the landmark in the prior's separator, so later observations of the same
-        point still link to the old ones; a smart factor would be folded with its point
-        and the track would have to start again. The landmark's stamp is that of its
-        newest observation: it leaves the window with the last keyframe that saw it."""
-        key = gtsam.symbol("l", track.track_id)
-        values.insert(key, gtsam.Point3(*track.point_W))
-        stamps[key] = t_ns * 1e-9
-        track.landmark, track.slot = key, None
-        for i in range(len(track)):
-            factors.add(self.smart.projection(track, i, key))
-        self.stats.tracks_to_landmarks += 1
-        return [(track, kf) for kf in track.keyframes]
-
-    def _leaving_keyframes(self, t_ns: int) -> set[int]:
-        """Keyframes the window marginalizes in this update (landmark edge policy only)."""
-        leaving_keys = getattr(self._backend, "leaving_keys", None)
-        if leaving_keys is None or self.cfg["fixed_lag.edge_policy"] != "landmark":
-            return set()
-        return {gtsam.Symbol(key).index() for key in leaving_keys(t_ns * 1e-9)
-                if gtsam.Symbol(key).chr() == ord("x")}
-
-    def _window_keyframes(self, k: int) -> set[int] | None:
-        """Keyframes whose pose is still in a fixed-lag window (None: iSAM2 keeps all)."""
-        keys = getattr(self._backend, "window_keys", None)
-        if keys is None:
-            return None
-        window = {gtsam.Symbol(key).index() for key in keys if gtsam.Symbol(key).chr() == ord("x")}
-        window.add(k)
-        return window
-
-    def _restart_folded_tracks(self, touched: list[Track]) -> None:
-        """Tracks whose factor a fixed-lag window folded into its prior start afresh
-        (``touched``: the tracks of this update, ended ones included)."""
-        folded = getattr(self._backend, "folded_slots", None)
-        if folded is None:
-            return
-        estimate = self._backend.estimate
-        for track in {id(t): t for t in [*self.tracks.tracks.values(), *touched]}.values():
-            if track.landmark is not None:
-                for kf in [kf for kf, slot in track.obs_slots.items() if slot in folded]:
-                    del track.obs_slots[kf]  # that observation now lives in the prior
-                if not estimate.exists(track.landmark):  # the landmark itself left
-                    track.restart()
-                    self.stats.tracks_restarted += 1
-            elif track.in_graph and track.slot in folded:
-                track.restart()
-                self.stats.tracks_restarted += 1
-
-
-    def _ready_to_join(self, track: Track, k: int, predicted: gtsam.Pose3) -> bool:
-        """Enough observations, a valid triangulation with every observation inside the
-        gate (else the worst one is dropped), and enough parallax."""
-        if len(track) < self.cfg["tracks.min_observations"]:
-            return False
-        estimate = self._backend.estimate
-        values = gtsam.Values()
-        for kf in track.keyframes:
-            values.insert(X(kf), predicted if kf == k else estimate.atPose3(X(kf)))
-        rep = self.smart.reprojection(track, values)
-        if rep.point_W is None:
-            return False
-        worst = int(np.argmax(rep.whitened))
-        if rep.whitened[worst] > self.cfg["tracks.outlier_gate_sigma"]:
-            track.remove_observation(track.keyframes[worst])
-            self.stats.outliers_rejected += 1
-            return False
-        # a point next to the cameras is a degenerate triangulation (tiny baseline with a
-        # wrong observation), whatever angle it subtends
-        return (rep.parallax_deg >= self.cfg["tracks.min_parallax_deg"]
-                and rep.min_range_m >= self.cfg["tracks.min_range_m"])
-
-    def _gate_predicted(self, frame: FeatureFrame, uv: np.ndarray, selected: np.ndarray,
-                        pose: gtsam.Pose3) -> None:
-        """Refuse new observations that are far off their track's triangulated point."""
-        gate = self.cfg["tracks.outlier_gate_sigma"] * PREDICTION_GATE_FACTOR
-        R_WC, p_WC = self.smart.camera_poses([pose])
-        for i in np.flatnonzero(selected):
-            track = self.tracks.tracks.get(int(frame.ids[i]))
-            if track is None or track.point_W is None:
-                continue
-            if self.smart.whitened_errors(track.point_W, R_WC, p_WC, uv[i:i + 1])[0] > gate:
-                selected[i] = False
-                self.stats.outliers_rejected += 1
-
-    def _gate_solved(self, tracks: list[Track]) -> None:
-        """After the solve: drop each track's worst observation beyond the gate.
-
-        The track is marked dirty, so the next update replaces its factor; a track left
-        with fewer than two observations is removed from the graph.
-        """
-        gate = self.cfg["tracks.outlier_gate_sigma"]
-        estimate = self._backend.estimate
-        for track in tracks:
-            if track.landmark is not None:
-                self._gate_landmark(track, estimate, gate)
-                continue
-            rep = self.smart.reprojection(track, estimate)
-            if rep.point_W is None:
-                continue
-            track.point_W = rep.point_W
-            worst = int(np.argmax(rep.whitened))
-            if rep.whitened[worst] > gate:
-                track.remove_observation(track.keyframes[worst])
-                track.point_W = None
-                self.stats.outliers_rejected += 1
-                if len(track) < 2:
-                    self._remove_next.append(track.slot)
-                    track.in_graph, track.slot = False, None
-
-    def _gate_landmark(self, track: Track, estimate: gtsam.Values, gate: float) -> None:
-        """The same gate for a landmark track: its worst observation still in the window
-        loses its projection factor at the next update."""
-        if not estimate.exists(track.landmark):
-            return
-        track.point_W = np.asarray(estimate.atPoint3(track.landmark))
-        live = [i for i, kf in enumerate(track.keyframes) if kf in track.obs_slots]
-        if not live:
-            return
-        R_WC, p_WC = self.smart.camera_poses([estimate.atPose3(X(track.keyframes[i]))
-                                              for i in live])
-        errors = self.smart.whitened_errors(track.point_W, R_WC, p_WC,
-                                            np.asarray([track.uv[i] for i in live]))
-        worst = int(np.argmax(errors))
-        if errors[worst] > gate:
-            kf = track.keyframes[live[worst]]
-            self._remove_next.append(track.obs_slots.pop(kf))
-            track.remove_observation(kf)
-            self.stats.outliers_rejected += 1
-
     def _finish(self, k: int, t_ns: int, start: float, solve_ms: float, features: int,
                 reason: str) -> KeyframeOutput:
         estimate = self._backend.estimate
@@ -608,7 +385,7 @@ class Estimator:
                            joint_cov=joint)
         self.stats.keyframes += 1
         self.stats.last_solve_ms = solve_ms
-        self.stats.tracks_in_graph = len(self.tracks.in_graph())
+        self.stats.tracks_in_graph = len(self.vision.tracks.in_graph())
         self._update_state(k, t_ns)
         nav = self.nav_estimate()
         self.propagator.reset(nav, joint)
@@ -735,9 +512,8 @@ class Estimator:
                       _bounded(vel_cov, RECOVERY_VELOCITY_SIGMAS), good.index)
         bias_sigmas = RECOVERY_BIAS_INFLATION * np.r_[
             np.full(3, self.cfg["init.acc_bias_sigma"]), np.full(3, self.cfg["init.gyro_bias_sigma"])]
-        self.tracks.clear()
+        self.vision.clear()
         self.policy.reset()
-        self._remove_next = []
         self._recovered_at = self._next_index
         try:
             self._backend = self._backend_factory(self.cfg)

@@ -81,3 +81,27 @@ class NavEstimate:
     def v_B(self) -> np.ndarray:
         """Body velocity expressed in the body frame (nav_msgs/Odometry twist semantics)."""
         return self.R_WB.T @ self.v_W
+
+
+@dataclass
+class EstimatorStats:
+    """Counters for diagnostics and metrics; they survive resets."""
+
+    keyframes: int = 0
+    frames: int = 0
+    frames_waiting_for_imu: int = 0
+    frames_without_features: int = 0
+    frames_in_imu_gaps: int = 0
+    solver_failures: int = 0
+    divergences: int = 0
+    imu_gaps: int = 0  # bridged or restarted
+    imu_gap_restarts: int = 0
+    relocalized: int = 0  # keyframes across a gap started from a PnP fit
+    resets: int = 0
+    outliers_rejected: int = 0
+    zero_velocity_updates: int = 0
+    tracks_restarted: int = 0
+    tracks_to_landmarks: int = 0
+    tracks_in_graph: int = 0
+    last_solve_ms: float = 0.0
+    last_error: str = ""

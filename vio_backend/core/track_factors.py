@@ -1,0 +1,253 @@
+"""The vision side of the graph: which factor each feature track feeds, and the gates.
+
+The estimator owns the states and the IMU chain; this part decides, at every keyframe,
+which smart factors join, are rebuilt (the old one removed by slot in the same update) or
+leave; when a smart factor becomes an explicit landmark before a fixed-lag window
+marginalizes its oldest keyframe ('landmark' edge policy); which tracks start afresh
+because their factor was folded into the window's prior; and which observations the
+outlier gates refuse before a solve (against the prediction) and after it (against the
+solution). The backend is passed in, since a recovery replaces it.
+"""
+from __future__ import annotations
+
+from typing import Any
+
+import gtsam
+import numpy as np
+from gtsam.symbol_shorthand import X
+
+from .config import Config
+from .smart_factors import SmartFactorBuilder
+from .tracks import Track, TrackManager
+from .types import EstimatorStats, FeatureFrame
+
+# A new observation of a triangulated track is refused before the solve when it is this
+# many times beyond the gate: the IMU-predicted pose is less certain than a solved one.
+PREDICTION_GATE_FACTOR = 3.0
+
+
+class TrackFactors:
+    """The tracks, the smart-factor builder, and the slots to remove at the next update."""
+
+    def __init__(self, cfg: Config, stats: EstimatorStats) -> None:
+        self.cfg = cfg
+        self.stats = stats
+        self.tracks = TrackManager(cfg["tracks.max_observations"])
+        self.smart = SmartFactorBuilder(cfg)
+        self.remove_next: list[int] = []  # factors the gates took out, removed next update
+
+    def clear(self) -> None:
+        """Forget every track (a new graph: their keyframes are gone)."""
+        self.tracks.clear()
+        self.remove_next = []
+
+    def observe(self, k: int, frame: FeatureFrame,
+                pose: gtsam.Pose3 | None = None) -> list[Track]:
+        """Add keyframe ``k``'s observations of the selected tracks, first refusing those
+        far off their triangulated point when ``pose`` (the prediction) is given; returns
+        the tracks that ended."""
+        selected = self.tracks.select(frame, self.cfg["tracks.max_features"])
+        uv = self.smart.pixels(frame.xy)
+        if pose is not None:
+            self.gate_predicted(frame, uv, selected, pose)
+        return self.tracks.observe_keyframe(k, frame, uv, selected)
+
+    @staticmethod
+    def record_slots(added: list[tuple[Track, int | None]], slots: list[int]) -> None:
+        """Store the slots the backend gave the factors ``changes`` appended."""
+        for (track, kf), slot in zip(added, slots):
+            if kf is None:
+                track.slot = slot
+            else:
+                track.obs_slots[kf] = slot
+            track.in_graph, track.dirty = True, False
+
+    def points_seen(self, frame: FeatureFrame) -> tuple[np.ndarray, np.ndarray]:
+        """Triangulated points of the tracks ``frame`` sees (N x 3) and their normalized
+        image coordinates in it (N x 2)."""
+        points, xy = [], []
+        for i, feature in enumerate(frame.ids):
+            track = self.tracks.tracks.get(int(feature))
+            if track is not None and track.point_W is not None:
+                points.append(track.point_W)
+                xy.append(frame.xy[i])
+        return np.asarray(points).reshape(-1, 3), np.asarray(xy).reshape(-1, 2)
+
+    def changes(self, backend: Any, k: int, t_ns: int, ended: list[Track],
+                predicted: gtsam.Pose3, factors: gtsam.NonlinearFactorGraph,
+                values: gtsam.Values, stamps: dict[int, float]
+                ) -> tuple[list[int], list[tuple[Track, int | None]]]:
+        """Slots to remove, and (track, keyframe) of every factor appended to ``factors``
+        (keyframe None for a smart factor, else the projection factor of that keyframe).
+
+        A smart track in the graph is rebuilt when its observations changed (a new one, or
+        an outlier removed); the old factor goes by slot in the same update. Other tracks
+        join once ``_ready_to_join``. In a fixed-lag window with the 'landmark' edge
+        policy, a smart track about to lose its oldest keyframe to marginalization becomes
+        an explicit landmark first (see ``_to_landmark``); a landmark track then gets one
+        projection factor per new observation. A track that ended keeps its factors.
+        """
+        in_window = _window_keyframes(backend, k)
+        leaving = self._leaving_keyframes(backend, t_ns)
+        remove = list(self.remove_next)
+        added: list[tuple[Track, int | None]] = []
+        for track in [t for t in ended if t.in_graph] + list(self.tracks.tracks.values()):
+            if track.landmark is not None:
+                if track.keyframes and track.keyframes[-1] == k and k not in track.obs_slots:
+                    factors.add(self.smart.projection(track, -1, track.landmark))
+                    added.append((track, k))
+                    stamps[track.landmark] = t_ns * 1e-9
+                continue
+            if track.in_graph:
+                if leaving and track.point_W is not None and leaving & set(track.keyframes):
+                    remove.append(track.slot)
+                    added += self._to_landmark(track, factors, values, stamps, t_ns)
+                elif track.dirty:
+                    remove.append(track.slot)
+                    if len(track) >= 2:
+                        factors.add(self.smart.build(track))
+                        added.append((track, None))
+                    else:
+                        track.in_graph, track.slot = False, None
+                continue
+            if in_window is not None:
+                track.keep_keyframes(in_window)
+            if not track.ended and self._ready_to_join(backend, track, k, predicted):
+                factors.add(self.smart.build(track))
+                added.append((track, None))
+        return remove, added
+
+    def _to_landmark(self, track: Track, factors: gtsam.NonlinearFactorGraph,
+                     values: gtsam.Values, stamps: dict[int, float],
+                     t_ns: int) -> list[tuple[Track, int | None]]:
+        """Replace a smart factor by an explicit landmark and one projection factor per
+        observation, before its oldest keyframe is marginalized. The marginalization then
+        keeps the landmark in the prior's separator, so later observations of the same
+        point still link to the old ones; a smart factor would be folded with its point
+        and the track would have to start again. The landmark's stamp is that of its
+        newest observation: it leaves the window with the last keyframe that saw it."""
+        key = gtsam.symbol("l", track.track_id)
+        values.insert(key, gtsam.Point3(*track.point_W))
+        stamps[key] = t_ns * 1e-9
+        track.landmark, track.slot = key, None
+        for i in range(len(track)):
+            factors.add(self.smart.projection(track, i, key))
+        self.stats.tracks_to_landmarks += 1
+        return [(track, kf) for kf in track.keyframes]
+
+    def _leaving_keyframes(self, backend: Any, t_ns: int) -> set[int]:
+        """Keyframes the window marginalizes in this update (landmark edge policy only)."""
+        leaving_keys = getattr(backend, "leaving_keys", None)
+        if leaving_keys is None or self.cfg["fixed_lag.edge_policy"] != "landmark":
+            return set()
+        return {gtsam.Symbol(key).index() for key in leaving_keys(t_ns * 1e-9)
+                if gtsam.Symbol(key).chr() == ord("x")}
+
+    def restart_folded(self, backend: Any, touched: list[Track]) -> None:
+        """Tracks whose factor a fixed-lag window folded into its prior start afresh
+        (``touched``: the tracks of this update, ended ones included)."""
+        folded = getattr(backend, "folded_slots", None)
+        if folded is None:
+            return
+        estimate = backend.estimate
+        for track in {id(t): t for t in [*self.tracks.tracks.values(), *touched]}.values():
+            if track.landmark is not None:
+                for kf in [kf for kf, slot in track.obs_slots.items() if slot in folded]:
+                    del track.obs_slots[kf]  # that observation now lives in the prior
+                if not estimate.exists(track.landmark):  # the landmark itself left
+                    track.restart()
+                    self.stats.tracks_restarted += 1
+            elif track.in_graph and track.slot in folded:
+                track.restart()
+                self.stats.tracks_restarted += 1
+
+    def _ready_to_join(self, backend: Any, track: Track, k: int,
+                       predicted: gtsam.Pose3) -> bool:
+        """Enough observations, a valid triangulation with every observation inside the
+        gate (else the worst one is dropped), and enough parallax."""
+        if len(track) < self.cfg["tracks.min_observations"]:
+            return False
+        estimate = backend.estimate
+        values = gtsam.Values()
+        for kf in track.keyframes:
+            values.insert(X(kf), predicted if kf == k else estimate.atPose3(X(kf)))
+        rep = self.smart.reprojection(track, values)
+        if rep.point_W is None:
+            return False
+        worst = int(np.argmax(rep.whitened))
+        if rep.whitened[worst] > self.cfg["tracks.outlier_gate_sigma"]:
+            track.remove_observation(track.keyframes[worst])
+            self.stats.outliers_rejected += 1
+            return False
+        # a point next to the cameras is a degenerate triangulation (tiny baseline with a
+        # wrong observation), whatever angle it subtends
+        return (rep.parallax_deg >= self.cfg["tracks.min_parallax_deg"]
+                and rep.min_range_m >= self.cfg["tracks.min_range_m"])
+
+    def gate_predicted(self, frame: FeatureFrame, uv: np.ndarray, selected: np.ndarray,
+                       pose: gtsam.Pose3) -> None:
+        """Refuse new observations that are far off their track's triangulated point."""
+        gate = self.cfg["tracks.outlier_gate_sigma"] * PREDICTION_GATE_FACTOR
+        R_WC, p_WC = self.smart.camera_poses([pose])
+        for i in np.flatnonzero(selected):
+            track = self.tracks.tracks.get(int(frame.ids[i]))
+            if track is None or track.point_W is None:
+                continue
+            if self.smart.whitened_errors(track.point_W, R_WC, p_WC, uv[i:i + 1])[0] > gate:
+                selected[i] = False
+                self.stats.outliers_rejected += 1
+
+    def gate_solved(self, backend: Any, tracks: list[Track]) -> None:
+        """After the solve: drop each track's worst observation beyond the gate.
+
+        The track is marked dirty, so the next update replaces its factor; a track left
+        with fewer than two observations is removed from the graph.
+        """
+        gate = self.cfg["tracks.outlier_gate_sigma"]
+        estimate = backend.estimate
+        for track in tracks:
+            if track.landmark is not None:
+                self._gate_landmark(track, estimate, gate)
+                continue
+            rep = self.smart.reprojection(track, estimate)
+            if rep.point_W is None:
+                continue
+            track.point_W = rep.point_W
+            worst = int(np.argmax(rep.whitened))
+            if rep.whitened[worst] > gate:
+                track.remove_observation(track.keyframes[worst])
+                track.point_W = None
+                self.stats.outliers_rejected += 1
+                if len(track) < 2:
+                    self.remove_next.append(track.slot)
+                    track.in_graph, track.slot = False, None
+
+    def _gate_landmark(self, track: Track, estimate: gtsam.Values, gate: float) -> None:
+        """The same gate for a landmark track: its worst observation still in the window
+        loses its projection factor at the next update."""
+        if not estimate.exists(track.landmark):
+            return
+        track.point_W = np.asarray(estimate.atPoint3(track.landmark))
+        live = [i for i, kf in enumerate(track.keyframes) if kf in track.obs_slots]
+        if not live:
+            return
+        R_WC, p_WC = self.smart.camera_poses([estimate.atPose3(X(track.keyframes[i]))
+                                              for i in live])
+        errors = self.smart.whitened_errors(track.point_W, R_WC, p_WC,
+                                            np.asarray([track.uv[i] for i in live]))
+        worst = int(np.argmax(errors))
+        if errors[worst] > gate:
+            kf = track.keyframes[live[worst]]
+            self.remove_next.append(track.obs_slots.pop(kf))
+            track.remove_observation(kf)
+            self.stats.outliers_rejected += 1
+
+
+def _window_keyframes(backend: Any, k: int) -> set[int] | None:
+    """Keyframes whose pose is still in a fixed-lag window (None: iSAM2 keeps all)."""
+    keys = getattr(backend, "window_keys", None)
+    if keys is None:
+        return None
+    window = {gtsam.Symbol(key).index() for key in keys if gtsam.Symbol(key).chr() == ord("x")}
+    window.add(k)
+    return window
