@@ -143,11 +143,8 @@ CASES = [Case(f, s, seed) for f in FAULTS for s in SOURCES for seed in SEEDS]
 
 # Cases the estimator does not pass yet: (test, case) -> what it does wrong, as observed.
 # strict: a fix turns them into failures, so a mark cannot outlive its bug.
-XFAIL: dict[tuple[str, str], str] = {
-    ("ate", "imu-nan-bundled-seed1"): "36 NaN IMU samples (1 %) dropped after 22 s: ATE "
-                                      "0.0893 m vs clean 0.0628 m (1.42x > 1.3x); seed 2 "
-                                      "1.08x: the estimator's run-to-run sensitivity",
-}
+# None at the moment.
+XFAIL: dict[tuple[str, str], str] = {}
 
 
 def cases(test: str, faults: tuple[str, ...]) -> list[Any]:
@@ -503,17 +500,19 @@ def test_back_to_tracking_within_2_s(matrix: Matrix, case: Case):
     assert settled - end <= RECOVERY_S
 
 
-ALMOST_CLEAN = 1.3  # see ate_bound
+ALMOST_CLEAN = 1.5  # see ate_bound
 
 
 def ate_bound(case: Case, clean_ate: float, record: dict[str, Any]) -> tuple[float, str]:
     """The ATE a faulty run may reach, and why.
 
     - NaN/Inf, duplicates, reordering, malformed messages: the estimator must see almost
-      the clean input. "Almost" is what it is sensitive to: dropping 0.2 % of the IMU
-      samples of the bundled cut after 22 s (about 7 samples) moved its ATE from 0.063 m
-      to 0.068-0.075 m over three seeds (up to 1.19x), the spread of discrete decisions
-      (gates, track admission, relinearization) taken differently. So 1.3x the clean run.
+      the clean input, and do as well as it does on any input that close. How well that
+      is, is measured by benchmarks/sensitivity.py: dropping 0.2 % of the IMU samples of
+      the bundled cut after 22 s (about 7 samples, placed by 10 seeds) gives 1.02-1.39x
+      the clean ATE (median 1.13), 1 % gives 0.83-1.42x (median 1.19): the spread of
+      discrete decisions (gates, track admission, relinearization) taken differently, the
+      clean run near its low end. So 1.5x the clean run, just above that spread.
     - outliers, wrong associations: gated: 1.5x (the work item).
     - IMU gap of T s: the motion inside it is unknown. The estimator bridges it assuming
       at most imu.gap_acc_sigma of unknown acceleration, 0.5 σ T² of position: the clean
@@ -582,7 +581,7 @@ def test_duplicated_samples_are_refused(matrix: Matrix, case: Case):
 def test_late_samples_are_put_back_in_order(matrix: Matrix, case: Case):
     """In stamp order the reader's buffer undoes a 50 ms delay: the clean trajectory.
     Fed in arrival order, every late sample is inserted in order or refused (never
-    integrated twice or out of order), and the estimate stays within 1.3x clean."""
+    integrated twice or out of order), and the estimate stays within ALMOST_CLEAN x clean."""
     run, clean = matrix.case(case)
     record = run.truth["faults"][0]
     assert record["arrive_out_of_order"] > 0
