@@ -39,7 +39,7 @@ import gtsam
 import numpy as np
 
 from .config import Config
-from .isam2_backend import SolverError, first_sentence
+from .isam2_backend import solver_errors
 
 LAMBDA_INITIAL = 1e-5
 LAMBDA_FACTOR = 10.0
@@ -104,7 +104,7 @@ class FixedLagBackend:
                timestamps: dict[int, float], remove: list[int]) -> list[int]:
         """Add factors and values, remove factors by slot, solve, then marginalize the
         keyframes older than the lag. Returns the new factors' slots."""
-        try:
+        with solver_errors():
             for slot in remove:
                 self._remove(slot)
             slots = [self._insert(factors.at(i)) for i in range(factors.size())]
@@ -116,17 +116,13 @@ class FixedLagBackend:
             self.folded_slots = set()
             self._marginalize_old()
             self._estimate = self._evaluation_point()
-        except (RuntimeError, ValueError) as exc:
-            raise SolverError(first_sentence(exc)) from exc
         return slots
 
     def refine(self, iterations: int) -> None:
         """Up to ``iterations`` more Levenberg-Marquardt steps on the window as it is."""
-        try:
+        with solver_errors():
             self._optimize(iterations)
             self._estimate = self._evaluation_point()
-        except (RuntimeError, ValueError) as exc:
-            raise SolverError(first_sentence(exc)) from exc
 
     @property
     def estimate(self) -> gtsam.Values:
@@ -135,7 +131,7 @@ class FixedLagBackend:
     def joint_covariance(self, keys: list[int]) -> np.ndarray:
         """Joint marginal of ``keys`` from the last linear system of the solve (the newest
         states' marginal is the same before and after marginalizing the oldest)."""
-        try:
+        with solver_errors("marginal covariance failed: "):
             linear = self._linear if self._linear is not None else self._graph().linearize(
                 self._theta)
             marginals = gtsam.Marginals(linear, self._theta.zeroVectors())
@@ -143,9 +139,7 @@ class FixedLagBackend:
             for key in keys:
                 key_vector.append(key)
             joint = marginals.jointMarginalCovariance(key_vector)
-            return np.block([[joint.at(a, b) for b in keys] for a in keys])
-        except (RuntimeError, ValueError) as exc:
-            raise SolverError(f"marginal covariance failed: {first_sentence(exc)}") from exc
+        return np.block([[joint.at(a, b) for b in keys] for a in keys])
 
     def num_factors(self) -> int:
         return len(self._factors)

@@ -9,6 +9,9 @@ update.
 """
 from __future__ import annotations
 
+from contextlib import contextmanager
+from typing import Iterator
+
 import gtsam
 import numpy as np
 
@@ -28,6 +31,16 @@ def first_sentence(exc: BaseException) -> str:
             break
         lines.append(line.strip())
     return " ".join(lines) or type(exc).__name__
+
+
+@contextmanager
+def solver_errors(what: str = "") -> Iterator[None]:
+    """GTSAM's failures (a bare RuntimeError; ValueError from the wrapper) as SolverError,
+    carrying the first sentence of GTSAM's message after ``what``."""
+    try:
+        yield
+    except (RuntimeError, ValueError) as exc:
+        raise SolverError(what + first_sentence(exc)) from exc
 
 
 def isam2_params(cfg: Config) -> gtsam.ISAM2Params:
@@ -55,22 +68,18 @@ class Isam2Backend:
         del timestamps
         update_params = gtsam.ISAM2UpdateParams()
         update_params.removeFactorIndices = list(remove)
-        try:
+        with solver_errors():
             result = self.isam.update(factors, values, update_params)
             self._estimate = self.isam.calculateEstimate()
-        except (RuntimeError, ValueError) as exc:
-            raise SolverError(first_sentence(exc)) from exc
         return list(result.getNewFactorsIndices())
 
     def refine(self, iterations: int) -> None:
         """More Gauss-Newton steps on the graph as it is: iSAM2 takes one per update,
         which a keyframe far from its prediction (after an IMU gap) needs several of."""
-        try:
+        with solver_errors():
             for _ in range(iterations):
                 self.isam.update()
             self._estimate = self.isam.calculateEstimate()
-        except (RuntimeError, ValueError) as exc:
-            raise SolverError(first_sentence(exc)) from exc
 
     @property
     def estimate(self) -> gtsam.Values:
@@ -82,11 +91,9 @@ class Isam2Backend:
         key_vector = gtsam.KeyVector()
         for key in keys:
             key_vector.append(key)
-        try:
+        with solver_errors("marginal covariance failed: "):
             joint = self.isam.jointMarginalCovariance(key_vector)
-            return np.block([[joint.at(a, b) for b in keys] for a in keys])
-        except (RuntimeError, ValueError) as exc:
-            raise SolverError(f"marginal covariance failed: {exc}") from exc
+        return np.block([[joint.at(a, b) for b in keys] for a in keys])
 
     def num_factors(self) -> int:
         return self.isam.getFactorsUnsafe().size()
