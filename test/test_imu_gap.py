@@ -3,9 +3,11 @@ import numpy as np
 import pytest
 
 from vio_backend.core.config import Config
+from vio_backend.core.covariance import pose_cov_gtsam_to_ros
 from vio_backend.core.estimator import Estimator
 from vio_backend.core.types import ImuSample, TrackingState
-from vio_backend.eval.metrics import ate
+from vio_backend.eval.consistency import PublishedPose, pose_nees
+from vio_backend.eval.metrics import ate, chi2_band
 from vio_backend.replay import trajectory_of
 from vio_backend.sim import feed
 from vio_backend.sim.bag_maker import synthetic_recording
@@ -58,6 +60,22 @@ def test_a_half_second_gap_is_bridged_without_restart(recording, clean_ate):
     print(f"bridged {GAP_S} s gap: ATE {result.rmse_m:.4f} m, clean {clean_ate:.4f} m")
     assert result.rmse_m <= clean_ate + 0.01
     assert all(np.all(np.isfinite(o.estimate.pose_cov)) for o in outputs)
+
+
+def test_the_covariance_after_a_bridged_gap_covers_the_error(recording):
+    """Pose NEES of the keyframes in the 2 s after the gap. They are correlated in time,
+    so their mean is held to the 99 % point of a single χ²(6) value, not to the much
+    narrower band of independent samples."""
+    _, outputs, gap_end = run_with_gap(CFG, recording)
+    published = [PublishedPose(o.estimate.t_ns, o.estimate.R_WB, o.estimate.p_WB,
+                               pose_cov_gtsam_to_ros(o.estimate.pose_cov, o.estimate.R_WB))
+                 for o in outputs]
+    result = pose_nees(published, recording.groundtruth)
+    after = (result.t_ns >= gap_end) & (result.t_ns < gap_end + 2_000_000_000)
+    print(f"pose NEES in the 2 s after the gap: {result.pose[after].mean():.2f} "
+          f"({after.sum()} keyframes), whole run {result.pose.mean():.2f}")
+    assert after.sum() >= 5
+    assert result.pose[after].mean() <= chi2_band(6, 1, confidence=0.98)[1]
 
 
 def test_a_gap_longer_than_the_bridge_restarts_and_says_so(recording, clean_ate):
