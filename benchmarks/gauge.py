@@ -26,6 +26,7 @@ from vio_backend.sim.features import TrackParams
 CONFIGS = {
     "isam2": {"backend": "isam2"},
     "fixed_lag (FEJ)": {"backend": "fixed_lag"},
+    "fixed_lag (FEJ, all states)": {"backend": "fixed_lag", "fixed_lag.fej_states": "all"},
     "fixed_lag (no FEJ)": {"backend": "fixed_lag", "fixed_lag.fej": False},
 }
 

@@ -97,6 +97,7 @@ vio_backend:
       lag_s: 3.0
       lag_keyframes: 0
       fej: true
+      fej_states: landmarks
       edge_policy: landmark
       ablation_depth: 20
       max_iterations: 3

@@ -225,9 +225,12 @@ def test_relinearizing_the_prior_creates_yaw_information_fej_does_not():
     ablation = _yaw_sd_ratio({"backend": "fixed_lag", "fixed_lag.fej": False})
     full = _yaw_sd_ratio({"backend": "isam2"})
     restart = _yaw_sd_ratio({"backend": "fixed_lag", "fixed_lag.edge_policy": "restart"})
+    every_state = _yaw_sd_ratio({"backend": "fixed_lag", "fixed_lag.fej_states": "all"})
     assert full > 0.99  # full smoothing relinearizes everything at one point: consistent
     assert ablation < 0.2  # the relinearized prior: yaw looks observed
     # the FEJ prior keeps most of the yaw uncertainty; relinearized poses next to frozen
     # landmarks still leak some (README, known limitations); without landmarks far less
     assert fej > 0.35 and fej > 3 * ablation
     assert restart > 0.8
+    # every state the prior touches frozen (translation carried along): no leak at all
+    assert every_state > 0.99

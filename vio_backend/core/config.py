@@ -179,6 +179,12 @@ PARAMETERS: tuple[ParamSpec, ...] = (
     _p("fixed_lag.fej", True, "First-estimates Jacobians: the marginalization prior keeps the "
        "Jacobian and point of its creation, and landmarks in it keep that point in every "
        "factor. false is an ablation that relinearizes the prior at the current estimate."),
+    _p("fixed_lag.fej_states", "landmarks", "With fixed_lag.fej: which states the prior touches "
+       "keep their first estimate as linearization point in every other factor. "
+       "'landmarks': only landmarks (poses and velocities relinearize, which leaks a little "
+       "yaw information); 'all': poses and velocities too, their points carried along "
+       "with the window's common translation (no leak; less accurate on the bundled bag).",
+       choices=("landmarks", "all")),
     _p("fixed_lag.edge_policy", "landmark", "A smart factor about to lose its oldest keyframe "
        "to marginalization: 'landmark' turns it into an explicit landmark with projection "
        "factors (the track goes on); 'restart' folds it into the prior and restarts the "

@@ -15,8 +15,10 @@ stay without information, however the estimate moves later. Explicit landmarks t
 enter the prior also keep their first estimate as linearization point in every factor
 (their estimate moves as x0 ⊕ δ): relinearizing a point that a frozen prior ties to
 marginalized poses rotates it out of the prior's nullspace and makes yaw look observed.
-Poses and velocities stay relinearized: holding them too froze nearly the whole window
-(smart factors fold with all their poses) and cost accuracy.
+Poses and velocities relinearize by default, which still leaks a little yaw information
+(the gauge benchmark). ``fixed_lag.fej_states: all`` holds them too, carried along with the
+window's common translation (``_recenter``): no leak, but on the bundled EuRoC-based bag
+the ATE rises from 0.056 m to 0.075 m, so it is not the default.
 
 The ablation (``fixed_lag.fej: false``) relinearizes the prior: before every solve the
 nonlinear factors folded by the last ``fixed_lag.ablation_depth`` marginalizations are
@@ -44,6 +46,9 @@ from .isam2_backend import solver_errors
 LAMBDA_INITIAL = 1e-5
 LAMBDA_FACTOR = 10.0
 LAMBDA_MAX = 1e5
+# With fixed_lag.fej_states 'all', frozen linearization points follow the window's common
+# translation once it exceeds this [m].
+RECENTER_M = 1e-3
 
 
 @dataclass
@@ -83,12 +88,13 @@ class FixedLagBackend:
         self.lag_s = cfg["fixed_lag.lag_s"]
         self.lag_keyframes = cfg["fixed_lag.lag_keyframes"]
         self.fej = cfg["fixed_lag.fej"]
+        self.fej_all = self.fej and cfg["fixed_lag.fej_states"] == "all"
         self.max_iterations = cfg["fixed_lag.max_iterations"]
         self.relative_tol = cfg["fixed_lag.relative_error_tol"]
         self._factors: dict[int, gtsam.NonlinearFactor] = {}
         self._key_slots: dict[int, set[int]] = {}
         self._theta = gtsam.Values()  # linearization point
-        self._fixed: set[int] = set()  # FEJ landmarks: linearization point held at x0
+        self._fixed: set[int] = set()  # FEJ states: linearization point held at x0
         self._delta: dict[int, np.ndarray] = {}  # their estimate is x0 ⊕ delta
         self._estimate = gtsam.Values()
         self._timestamps: dict[int, float] = {}
@@ -113,6 +119,7 @@ class FixedLagBackend:
             if not self.fej:
                 self._relinearize_prior()
             self._optimize()
+            self._recenter()
             self.folded_slots = set()
             self._marginalize_old()
             self._estimate = self._evaluation_point()
@@ -122,6 +129,7 @@ class FixedLagBackend:
         """Up to ``iterations`` more Levenberg-Marquardt steps on the window as it is."""
         with solver_errors():
             self._optimize(iterations)
+            self._recenter()
             self._estimate = self._evaluation_point()
 
     @property
@@ -223,6 +231,40 @@ class FixedLagBackend:
         self._theta = candidate
         self._theta.update(held)
 
+    def _recenter(self) -> None:
+        """With every separator state frozen: move the frozen points by the mean translation
+        of the frozen poses away from them.
+
+        The window can shift by decimetres after its oldest keyframe entered the prior
+        (absolute position is only weakly held). A frozen point left behind makes the
+        other factors on it see a wrong relative position (IMU: p_j − p_i; projections:
+        l − p), and their rotation Jacobians with it; on the bundled bag that tripled the
+        ATE. A common translation is harmless to move: those factors' residuals and the
+        yaw directions of their nullspace do not depend on it. The prior keeps its own
+        point (it holds what little is known of absolute position). A common yaw is not
+        moved: that would turn the frozen points along the very direction FEJ protects.
+        """
+        if not self.fej_all:
+            return
+        poses = [k for k in self._fixed if gtsam.Symbol(k).chr() == ord("x")]
+        if not poses:
+            return
+        current = self._evaluation_point()
+        t = np.mean([current.atPose3(k).translation() - self._theta.atPose3(k).translation()
+                     for k in poses], axis=0)
+        if np.linalg.norm(t) < RECENTER_M:
+            return
+        for key in self._fixed:
+            if gtsam.Symbol(key).chr() == ord("x"):
+                x0 = self._theta.atPose3(key)
+                moved = gtsam.Pose3(x0.rotation(), x0.translation() + t)
+                self._theta.update(key, moved)
+                self._delta[key] = moved.localCoordinates(current.atPose3(key))
+            elif gtsam.Symbol(key).chr() == ord("l"):
+                moved = np.asarray(self._theta.atPoint3(key)) + t
+                self._theta.update(key, moved)
+                self._delta[key] = np.asarray(current.atPoint3(key)) - moved
+
     # ------------------------------------------------------------------ marginalization
     def _cutoff(self, t_new: float | None = None) -> float:
         """Stamps before this leave the window (``t_new``: as if a state at it existed)."""
@@ -262,7 +304,9 @@ class FixedLagBackend:
             self._fixed.discard(key)
             self._delta.pop(key, None)
         if self.fej:
-            self._fixed.update(k for k in separator if gtsam.Symbol(k).chr() == ord("l"))
+            # biases are not among the unobservable directions: they always relinearize
+            frozen = (ord("l"), ord("x"), ord("v")) if self.fej_all else (ord("l"),)
+            self._fixed.update(k for k in separator if gtsam.Symbol(k).chr() in frozen)
         point = _subset(self._theta, separator)
         outputs = [gtsam.LinearContainerFactor(g, point) for g in gaussians]
         for factor in outputs:
