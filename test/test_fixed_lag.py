@@ -84,11 +84,13 @@ def _pose_chain_backend(cfg, n=6):
     return backend, noise
 
 
-@pytest.mark.parametrize("fej", [True, False])
-def test_prior_keeps_its_linearization_point_and_jacobian(fej):
+@pytest.mark.parametrize("fej, states", [(True, "landmarks"), (True, "all"), (False, "landmarks")])
+def test_prior_keeps_its_linearization_point_and_jacobian(fej, states):
     """Marginalize once, then pull the separator with new measurements: with FEJ the
-    prior's x0 and Jacobian stay as they were; the ablation relinearizes them."""
-    cfg = Config({"backend": "fixed_lag", "fixed_lag.lag_s": 3.5, "fixed_lag.fej": fej})
+    prior's x0 and Jacobian stay as they were (also when the separator's own
+    linearization point is frozen and carried along); the ablation relinearizes them."""
+    cfg = Config({"backend": "fixed_lag", "fixed_lag.lag_s": 3.5, "fixed_lag.fej": fej,
+                  "fixed_lag.fej_states": states})
     backend, noise = _pose_chain_backend(cfg, n=6)  # stamps 0..5: keys 0, 1 marginalized
     (slot, prior), = backend.prior_factors().items()
     x0 = gtsam.Values(backend.prior_points[slot])
