@@ -106,6 +106,23 @@ def _how_many(fraction: float, n: int) -> int:
     return min(int(math.floor(fraction * n + 0.5)), n)
 
 
+def _pick_features(stream: list[StreamMessage], messages: list[int], fraction: float,
+                   rng: np.random.Generator, finite_only: bool = False
+                   ) -> tuple[dict[int, list[int]], int, int]:
+    """A random ``fraction`` of the features (points) of ``messages`` (only finite ones
+    with ``finite_only``), grouped as {message index: point indices}; with how many were
+    picked, of how many."""
+    features = [(i, j) for i in messages for j, p in enumerate(stream[i].msg.points)
+                if not finite_only or (math.isfinite(p.x) and math.isfinite(p.y))]
+    chosen = rng.choice(len(features), _how_many(fraction, len(features)),
+                        replace=False) if features else []
+    by_message: dict[int, list[int]] = {}
+    for k in sorted(int(c) for c in chosen):
+        i, j = features[k]
+        by_message.setdefault(i, []).append(j)
+    return by_message, len(chosen), len(features)
+
+
 def _interval_record(window: tuple[int, int | None], ctx: FaultContext) -> dict[str, Any]:
     begin, end = window
     assert end is not None
@@ -171,13 +188,7 @@ def _feature_nan(stream: list[StreamMessage], params: dict[str, Any], ctx: Fault
                  rng: np.random.Generator) -> tuple[list[StreamMessage], dict[str, Any]]:
     """NaN or ±Inf in x or y of a fraction of all features (points)."""
     messages = _indices(stream, TOPIC_FEATURES, _window(params, ctx))
-    features = [(i, j) for i in messages for j in range(len(stream[i].msg.points))]
-    chosen = rng.choice(len(features), _how_many(params["fraction"], len(features)),
-                        replace=False) if features else []
-    by_message: dict[int, list[int]] = {}
-    for k in sorted(int(c) for c in chosen):
-        i, j = features[k]
-        by_message.setdefault(i, []).append(j)
+    by_message, picked, of = _pick_features(stream, messages, params["fraction"], rng)
     stream = list(stream)
     for i, js in by_message.items():
         item = stream[i]
@@ -186,8 +197,7 @@ def _feature_nan(stream: list[StreamMessage], params: dict[str, Any], ctx: Fault
             axis = "x" if rng.integers(2) == 0 else "y"
             points[j] = replace(points[j], **{axis: NON_FINITE[rng.integers(3)]})
         stream[i] = item._replace(msg=replace(item.msg, points=points))
-    return stream, {"features": len(chosen), "of": len(features),
-                    "messages": len(by_message)}
+    return stream, {"features": picked, "of": of, "messages": len(by_message)}
 
 
 def _imu_duplicates(stream: list[StreamMessage], params: dict[str, Any], ctx: FaultContext,
@@ -255,14 +265,8 @@ def _outliers(stream: list[StreamMessage], params: dict[str, Any], ctx: FaultCon
     becomes its normalized coordinates (the camera model undistorts the pixel) and the
     u, v channels the pixel, as a tracker that locked onto the wrong spot reports it."""
     messages = _indices(stream, TOPIC_FEATURES, _window(params, ctx))
-    features = [(i, j) for i in messages for j, p in enumerate(stream[i].msg.points)
-                if math.isfinite(p.x) and math.isfinite(p.y)]
-    chosen = rng.choice(len(features), _how_many(params["fraction"], len(features)),
-                        replace=False) if features else []
-    by_message: dict[int, list[int]] = {}
-    for k in sorted(int(c) for c in chosen):
-        i, j = features[k]
-        by_message.setdefault(i, []).append(j)
+    by_message, picked, of = _pick_features(stream, messages, params["fraction"], rng,
+                                            finite_only=True)
     camera = ctx.camera
     stream = list(stream)
     for i, js in by_message.items():
@@ -280,8 +284,7 @@ def _outliers(stream: list[StreamMessage], params: dict[str, Any], ctx: FaultCon
                 values[js] = uv[:, column]
                 msg = _replace_channel(msg, index, values)
         stream[i] = item._replace(msg=msg)
-    return stream, {"features": len(chosen), "of": len(features),
-                    "messages": len(by_message)}
+    return stream, {"features": picked, "of": of, "messages": len(by_message)}
 
 
 def _wrong_associations(stream: list[StreamMessage], params: dict[str, Any],
