@@ -60,9 +60,11 @@ vio_backend:
       acc_mean_drift: 0.15
       gyro_mean_drift: 0.02
       gyro_mean_max: 0.25
+      rest_max_flow_px: 2.0
       gyro_bias_sigma: 0.002
       acc_bias_sigma: 0.1
       velocity_sigma: 0.02
+      imu_only_velocity_sigma: 0.5
       roll_pitch_sigma: 0.01
       yaw_position_sigma: 0.001
     zupt:

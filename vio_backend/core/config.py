@@ -113,11 +113,20 @@ PARAMETERS: tuple[ParamSpec, ...] = (
        "differs by less than this [rad/s].", min=0.0),
     _p("init.gyro_mean_max", 0.25, "At rest the mean gyro rate is below this [rad/s]; it bounds "
        "the gyro bias the detector accepts.", min=0.0),
+    _p("init.rest_max_flow_px", 2.0, "When feature frames cover the rest window, rest also "
+       "needs the tracks seen in its first and last quarter to have moved less than this "
+       "(median, each end a per-track median) [px of the ideal pinhole]: an IMU cannot tell "
+       "rest from a slow cruise. Keep it above the front-end's noise: 1 px of noise "
+       "reads about 1.1 px at rest, up to 1.8 px with 30 tracks and 10 % outliers.", min=0.0),
     _p("init.gyro_bias_sigma", 2.0e-3, "Prior sigma of the gyro bias estimated at rest [rad/s].",
        min=1e-6),
     _p("init.acc_bias_sigma", 0.1, "Prior sigma of the accelerometer bias [m/s^2].", min=1e-6),
     _p("init.velocity_sigma", 0.02, "Prior sigma of the initial velocity (at rest) [m/s].",
        min=1e-6),
+    _p("init.imu_only_velocity_sigma", 0.5, "Prior sigma of the initial velocity when the "
+       "IMU alone found rest (no images over the window): it may be a slow cruise, which "
+       "the IMU cannot tell from rest, so a cruise of up to 1 m/s lies within 2 sigma "
+       "[m/s].", min=1e-6),
     _p("init.roll_pitch_sigma", 0.01, "Prior sigma of initial roll and pitch [rad].", min=1e-6),
     _p("init.yaw_position_sigma", 1.0e-3, "Prior sigma fixing the gauge: initial yaw [rad] and "
        "position [m].", min=1e-9),

@@ -145,6 +145,7 @@ class Estimator:
         """Forget everything and wait for rest again (time jumped back, or a user asked)."""
         self.stats.resets += 1
         self.imu.clear()
+        self.rest.clear()
         self.vision.clear()
         self.policy.reset()
         self._pending.clear()
@@ -182,6 +183,7 @@ class Estimator:
         return out
 
     def _process(self, frame: FeatureFrame) -> KeyframeOutput | None:
+        self.rest.add_frame(frame)
         if self._last is None:
             return self._try_initialize(frame)
         if self.imu.spacing_at(frame.t_ns) > self.cfg["imu.max_gap_s"] * 1e9:
@@ -219,13 +221,17 @@ class Estimator:
         pose_cov = np.zeros((6, 6))
         pose_cov[:3, :3] = R.T @ rot_cov_world @ R  # the prior is in body tangent space
         pose_cov[3:, 3:] = yaw**2 * np.eye(3)
-        vel_cov = cfg["init.velocity_sigma"] ** 2 * np.eye(3)
+        # the IMU alone cannot tell rest from a slow cruise: then the velocity is loose
+        velocity_sigma = cfg["init.velocity_sigma" if check.by_images
+                             else "init.imu_only_velocity_sigma"]
+        vel_cov = velocity_sigma**2 * np.eye(3)
         bias_sigmas = np.r_[np.full(3, cfg["init.acc_bias_sigma"]),
                             np.full(3, cfg["init.gyro_bias_sigma"])]
         self._backend = self._backend_factory(cfg)
         self._next_index = 0
         state = _Last(frame.t_ns, pose, np.zeros(3), bias, pose_cov, vel_cov)
-        output = self._start_graph(state, bias_sigmas, frame, start, "initialized at rest")
+        output = self._start_graph(state, bias_sigmas, frame, start,
+                                   f"initialized {check.reason}")
         self.imu.consume_until(frame.t_ns)
         return output
 
@@ -346,14 +352,16 @@ class Estimator:
     def _at_rest(self, t0_ns: int, t1_ns: int, decision: KeyframeDecision) -> bool:
         """Rest over the keyframe interval: IMU window statistics at rest, the interval's own
         means equal to the window's (so the start of a motion ends rest at once, where a
-        1 s window alone would lag), and the image features not moving."""
+        1 s window alone would lag), and the image features not moving, both over the
+        window (the test that starts the graph) and since the last keyframe. The IMU alone
+        never decides it here: a zero-velocity prior on a cruise ruins the estimate."""
         if not self.cfg["zupt.enabled"] or decision.parallax_px > self.cfg["zupt.max_flow_px"]:
             return False
         t, acc, gyro = self.imu.samples_since(t1_ns - self._rest_window_ns)
         keep = t <= t1_ns
         t, acc, gyro = t[keep], acc[keep], gyro[keep]
         check = self.rest.check(t, acc, gyro)
-        if not check.at_rest:
+        if not (check.at_rest and check.by_images):
             return False
         recent = t > t0_ns
         if not np.any(recent):

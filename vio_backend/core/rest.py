@@ -5,15 +5,32 @@ to 1 m/s², gyro std up to 0.08 rad/s), so per-sample spread cannot tell rest fr
 Means over half-windows can: vibration averages out, while motion shows as a change of
 the mean specific force (the rig accelerates or tilts) or of the mean rate (it turns).
 The specific-force norm must also match gravity, which rules out steady acceleration.
+
+Constant velocity is invisible to an IMU: a slow cruise with gentle turns passes every
+test above. So when feature frames cover the window, rest also needs the images to agree:
+the tracks seen at both ends of the window have not moved (:func:`window_flow_px`).
+Without images the IMU's answer stands, and the check says it was the IMU alone.
 """
 from __future__ import annotations
 
+from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
 
 from .config import Config
 from .geometry import so3_exp
+from .types import FeatureFrame
+
+# A frame with fewer features than this says nothing about the scene (a blank image).
+MIN_FRAME_FEATURES = 5
+# Tracks seen at both ends of the window needed to judge the flow; at rest tracks persist.
+MIN_COMMON_TRACKS = 5
+# The head and the tail of the window are its first and last quarter: each track's
+# position there is the median over those frames, so one noisy or outlying measurement
+# neither fakes motion nor hides it (a single frame pair with 1 px noise shows a median
+# displacement of 1.7 px at rest; medians over the quarters bring it to about 1.1 px).
+END_FRACTION = 0.25
 
 
 @dataclass(frozen=True)
@@ -24,10 +41,13 @@ class RestCheck:
     reason: str
     mean_acc: np.ndarray
     mean_gyro: np.ndarray
+    by_images: bool = False  # the images confirmed the IMU's answer (else the IMU alone)
+    flow_px: float | None = None  # median feature displacement over the window, if seen
 
 
 class RestDetector:
-    """Applies the ``init.*`` thresholds to a window of IMU samples."""
+    """Applies the ``init.*`` thresholds to a window of IMU samples and the feature frames
+    received over it (``add_frame``)."""
 
     def __init__(self, cfg: Config) -> None:
         self.window_ns = int(cfg["init.rest_window_s"] * 1e9)
@@ -36,9 +56,42 @@ class RestDetector:
         self.acc_drift = cfg["init.acc_mean_drift"]
         self.gyro_drift = cfg["init.gyro_mean_drift"]
         self.gyro_max = cfg["init.gyro_mean_max"]
+        self.max_flow_px = cfg["init.rest_max_flow_px"]
+        self.focal = np.asarray(cfg["camera.intrinsics"][:2], dtype=float)
+        self._frames: deque[FeatureFrame] = deque()
+
+    def add_frame(self, frame: FeatureFrame) -> None:
+        """Remember an image's tracks for the windows that will contain it."""
+        self._frames.append(frame)
+        while self._frames and self._frames[0].t_ns < frame.t_ns - 2 * self.window_ns:
+            self._frames.popleft()
+
+    def clear(self) -> None:
+        """Forget the frames (a reset)."""
+        self._frames.clear()
 
     def check(self, t_ns: np.ndarray, acc: np.ndarray, gyro: np.ndarray) -> RestCheck:
-        """Is the rig at rest over these samples (expected to span ``window_ns``)?"""
+        """Is the rig at rest over these samples (expected to span ``window_ns``), and do
+        the frames received over the same span agree?"""
+        imu = self._check_imu(t_ns, acc, gyro)
+        if not imu.at_rest:
+            return imu
+        end = int(t_ns[-1])
+        frames = [f for f in self._frames if end - self.window_ns <= f.t_ns <= end]
+        flow = window_flow_px(frames, end - self.window_ns, end, self.focal)
+        if flow is None:
+            if frames and len(frames[-1]) >= MIN_FRAME_FEATURES:
+                return RestCheck(False, "images do not cover the rest window yet",
+                                 imu.mean_acc, imu.mean_gyro)
+            return RestCheck(True, "at rest by the IMU alone", imu.mean_acc, imu.mean_gyro)
+        if flow > self.max_flow_px:
+            why = ("the tracks do not persist over the window" if not np.isfinite(flow)
+                   else f"the features moved by {flow:.1f} px")
+            return RestCheck(False, why, imu.mean_acc, imu.mean_gyro, flow_px=flow)
+        return RestCheck(True, "at rest", imu.mean_acc, imu.mean_gyro, True, flow)
+
+    def _check_imu(self, t_ns: np.ndarray, acc: np.ndarray, gyro: np.ndarray) -> RestCheck:
+        """The IMU's half of the test: window statistics that survive vibration."""
         if len(t_ns) < 10 or t_ns[-1] - t_ns[0] < 0.9 * self.window_ns:
             return RestCheck(False, "not enough IMU data yet", np.zeros(3), np.zeros(3))
         mean_acc = acc.mean(axis=0)
@@ -58,6 +111,39 @@ class RestDetector:
         else:
             return RestCheck(True, "at rest", mean_acc, mean_gyro)
         return RestCheck(False, reason, mean_acc, mean_gyro)
+
+
+def window_flow_px(frames: list[FeatureFrame], t0_ns: int, t1_ns: int,
+                   focal: np.ndarray) -> float | None:
+    """Median displacement [px of the ideal pinhole] of the tracks seen in both the head
+    (first quarter) and the tail (last quarter) of [t0, t1], each end a per-track median
+    position; inf when too few tracks are seen at both ends; None when the frames do not
+    cover both ends with features (no images, or a blank camera)."""
+    span = END_FRACTION * (t1_ns - t0_ns)
+    head = _positions([f for f in frames if f.t_ns <= t0_ns + span])
+    tail = _positions([f for f in frames if f.t_ns >= t1_ns - span])
+    if head is None or tail is None:
+        return None
+    common = head.keys() & tail.keys()
+    if len(common) < MIN_COMMON_TRACKS:
+        return float("inf")
+    moved = np.array([(tail[i] - head[i]) * focal for i in common])
+    return float(np.median(np.linalg.norm(moved, axis=1)))
+
+
+def _positions(frames: list[FeatureFrame]) -> dict[int, np.ndarray] | None:
+    """Per track id, the median of its normalized positions over ``frames``; None when
+    no frame has enough features to stand for the scene."""
+    frames = [f for f in frames if len(f) >= MIN_FRAME_FEATURES]
+    if not frames:
+        return None
+    ids = np.concatenate([np.asarray(f.ids, dtype=np.int64) for f in frames])
+    xy = np.concatenate([np.asarray(f.xy, dtype=float).reshape(-1, 2) for f in frames])
+    order = np.argsort(ids, kind="stable")
+    ids, xy = ids[order], xy[order]
+    unique, starts = np.unique(ids, return_index=True)
+    groups = np.split(xy, starts[1:])
+    return {int(i): np.median(g, axis=0) for i, g in zip(unique, groups)}
 
 
 def gravity_aligned_rotation(mean_acc: np.ndarray) -> np.ndarray:
