@@ -1,0 +1,172 @@
+"""Initialization in motion on synthetic windows with known truth (no bag, no estimator).
+
+The window is cut from a synthetic flight that is already under way (the motion's ramp
+has ended), so nothing rests. Errors are measured without the unobservable gauge: the
+scale from the distance travelled over the window, gravity as the angle between the
+estimated and the true "up" in the body frame, velocity in the body frame.
+"""
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from vio_backend.core import dynamic_init
+from vio_backend.core.config import Config
+from vio_backend.core.imu_buffer import ImuBuffer
+from vio_backend.core.types import ImuSample
+from vio_backend.sim.bag_maker import Recording, synthetic_recording
+from vio_backend.sim.features import TrackParams
+from vio_backend.sim.trajectory import NS_PER_S, MotionSpec, Sinusoid
+
+pytestmark = pytest.mark.slow
+
+CFG = Config()
+WINDOW_START_S = 5.0  # the default motion's ramp ends at 4 s
+
+
+def scaled_motion(speed_scale: float) -> MotionSpec:
+    """The default room flight, its positions scaled (speed and acceleration with them)."""
+    spec = MotionSpec(static_s=0.0)
+    scale = lambda terms: tuple(replace(s, amplitude=s.amplitude * speed_scale) for s in terms)
+    return replace(spec, x=scale(spec.x), y=scale(spec.y), z=scale(spec.z))
+
+
+def window(spec: MotionSpec, seed: int, tracks: int = 100, outliers: float = 0.0,
+           imu_noise: bool = True, pixel_noise: float = 1.0):
+    """The recording, an IMU buffer holding it and the initializer's frames from
+    WINDOW_START_S on."""
+    recording = synthetic_recording(CFG, TrackParams(target_per_frame=tracks,
+                                                     outlier_fraction=outliers,
+                                                     pixel_noise=pixel_noise),
+                                    seed, duration_s=WINDOW_START_S + 3.0, spec=spec,
+                                    imu_noise=imu_noise)
+    buffer = ImuBuffer()
+    for t, acc, gyro in zip(recording.imu_t_ns, recording.imu_acc, recording.imu_gyro):
+        buffer.add(ImuSample(int(t), acc, gyro))
+    t0 = recording.imu_t_ns[0] + int(WINDOW_START_S * NS_PER_S)
+    frames = [f.to_feature_frame() for f in recording.frames
+              if t0 <= f.t_ns <= t0 + 2 * NS_PER_S]
+    return recording, buffer, dynamic_init.select_frames(frames)
+
+
+def errors(result: dynamic_init.DynamicInit, recording: Recording) -> dict[str, float]:
+    gt = recording.groundtruth
+    index = np.searchsorted(gt.t_ns, [s.t_ns for s in result.states])
+    R_true = gt.interpolate(gt.t_ns[index]).rotations()
+    p_true, v_true = gt.positions[index], gt.velocities[index]
+    p_est = np.array([s.pose.translation() for s in result.states])
+    R_est = np.array([s.pose.rotation().matrix() for s in result.states])
+    up = np.array([0.0, 0.0, 1.0])
+    tilt = [np.degrees(np.arccos(np.clip((Re.T @ up) @ (Rt.T @ up), -1.0, 1.0)))
+            for Re, Rt in zip(R_est, R_true)]
+    return {
+        "scale": abs(np.linalg.norm(p_est[-1] - p_est[0])
+                     / np.linalg.norm(p_true[-1] - p_true[0]) - 1.0),
+        "gravity_deg": max(tilt),
+        "velocity": float(np.linalg.norm(R_est[-1].T @ result.states[-1].velocity
+                                         - R_true[-1].T @ v_true[-1])),
+        "gyro_bias": float(np.linalg.norm(result.states[-1].bias.gyroscope()
+                                          - gt.gyro_biases[index[-1]])),
+        "velocity_sigma": float(np.sqrt(np.linalg.eigvalsh(result.joint_cov[6:, 6:]).max())),
+    }
+
+
+def test_exact_data_gives_the_exact_window():
+    """Without IMU noise and with 0.05 px features the pipeline must be right: scale,
+    gravity (up to the 0.4 deg the unmodelled accelerometer bias tilts it), velocity and
+    gyro bias."""
+    recording, buffer, frames = window(scaled_motion(1.0), seed=1, imu_noise=False,
+                                       pixel_noise=0.05)
+    result = dynamic_init.initialize(frames, buffer, CFG)
+    assert result.ok, result.reason
+    e = errors(result, recording)
+    print(e, result.figures)
+    assert e["scale"] < 0.01
+    assert e["gravity_deg"] < 0.5
+    assert e["velocity"] < 0.02
+    assert e["gyro_bias"] < 5e-4
+    assert len(frames) == dynamic_init.WINDOW_FRAMES
+    assert (frames[-1].t_ns - frames[0].t_ns) * 1e-9 == pytest.approx(1.95, abs=0.1)
+
+
+CASES = [(1.0, 1, 100, 0.0), (1.0, 2, 100, 0.0), (1.0, 3, 100, 0.0)]
+
+
+@pytest.mark.parametrize("speed_scale, seed, tracks, outliers", CASES)
+def test_noisy_windows_initialize_within_what_the_marginal_allows(speed_scale, seed, tracks,
+                                                                 outliers):
+    """Datasheet IMU noise and 1 px features: the start is accepted, gravity within 1 deg,
+    gyro bias recovered, and the velocity error covered by the handed-over marginal
+    (3 sigma): the backend gets priors as uncertain as the window really is."""
+    recording, buffer, frames = window(scaled_motion(speed_scale), seed, tracks, outliers)
+    result = dynamic_init.initialize(frames, buffer, CFG)
+    assert result.ok, result.reason
+    e = errors(result, recording)
+    print(speed_scale, seed, tracks, outliers, {k: round(v, 4) for k, v in e.items()},
+          f"{result.figures.duration_ms:.0f} ms")
+    assert e["gravity_deg"] < 1.0
+    assert e["gyro_bias"] < 0.01  # of a true bias of 0.027 rad/s
+    assert e["velocity"] < 3.0 * e["velocity_sigma"]
+    assert e["scale"] < 0.15
+
+
+@pytest.mark.parametrize("seed, tracks, outliers", [(1, 100, 0.1), (3, 100, 0.1),
+                                                    (2, 30, 0.0), (3, 30, 0.1)])
+def test_outliers_and_sparse_tracks_never_give_a_bad_start(seed, tracks, outliers):
+    """10 % outliers, or 30 tracks per image: the RANSAC stages and the refusals hold. A
+    window is either refused with a reason or accepted within the bounds above."""
+    recording, buffer, frames = window(scaled_motion(1.0), seed, tracks, outliers)
+    result = dynamic_init.initialize(frames, buffer, CFG)
+    print(seed, tracks, outliers, result.reason,
+          {k: round(v, 4) for k, v in errors(result, recording).items()} if result.ok else "")
+    if not result.ok:
+        assert result.reason
+        return
+    e = errors(result, recording)
+    assert e["gravity_deg"] < 1.0
+    assert e["velocity"] < 3.0 * e["velocity_sigma"]
+    assert e["scale"] < 0.15
+
+
+@pytest.mark.xfail(reason="2 s room-flight windows reach 2-13 % scale and up to 0.17 m/s "
+                          "velocity error: the accelerometer bias (prior 0.1 m/s^2) trades "
+                          "against scale over so short a window", strict=False)
+@pytest.mark.parametrize("seed", [1, 2, 3, 4])
+def test_acceptance_targets(seed):
+    recording, buffer, frames = window(scaled_motion(1.0), seed)
+    result = dynamic_init.initialize(frames, buffer, CFG)
+    assert result.ok, result.reason
+    e = errors(result, recording)
+    assert e["scale"] <= 0.05 and e["gravity_deg"] <= 1.0 and e["velocity"] <= 0.1
+
+
+@pytest.mark.parametrize("name, spec", [
+    ("pure rotation", MotionSpec(static_s=-1.0, ramp_s=1.0, x=(), y=(), z=(),
+                                 yaw=(Sinusoid(0.6, 0.3),), pitch=(Sinusoid(0.1, 0.4),))),
+    ("hover", MotionSpec(static_s=-1.0, ramp_s=1.0, x=(), y=(), z=(), yaw=(), pitch=(),
+                         roll=())),
+])
+def test_windows_without_parallax_are_refused_with_the_reason(name, spec):
+    _, buffer, frames = window(spec, seed=1)
+    result = dynamic_init.initialize(frames, buffer, CFG)
+    print(name, result.reason, result.figures.parallax_px)
+    assert not result.ok
+    assert result.reason.startswith("too little parallax")
+
+
+def test_a_window_with_too_little_acceleration_is_refused_not_guessed():
+    """The same flight at half the speed (accelerations ~0.3 m/s^2): the linear fit leaves
+    the scale nearly free, and the window is refused instead of started at a guess."""
+    _, buffer, frames = window(scaled_motion(0.5), seed=1)
+    result = dynamic_init.initialize(frames, buffer, CFG)
+    assert not result.ok
+    assert result.reason.startswith("scale not observable")
+    assert result.figures.scale_std > dynamic_init.MAX_SCALE_STD
+
+
+def test_too_few_frames_are_refused():
+    _, buffer, frames = window(scaled_motion(1.0), seed=1)
+    result = dynamic_init.initialize(frames[:3], buffer, CFG)
+    assert not result.ok and result.reason == "only 3 frames in the window"

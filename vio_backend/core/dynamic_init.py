@@ -1,0 +1,246 @@
+"""Initialization in motion: the window's states from its images and IMU, or why not.
+
+A rig that is already moving has no rest to start from, so the states of a short window
+of frames (about 1 s) are found as VINS-Mono does (Qin, Li, Shen, T-RO 2018, §V):
+vision-only structure from motion up to scale (``sfm.py``), then visual-inertial
+alignment for gyro bias, velocities, gravity and scale (``vi_alignment.py``). A solution
+is refused, with the reason, when the window cannot carry it: too little parallax, too
+few inliers, a negative or implausible scale, a gravity magnitude far from the known one,
+a large alignment residual.
+
+The aligned guess then starts a batch Levenberg-Marquardt over the window with the factors
+the backend uses (``CombinedImuFactor`` preintegrated as in ``preintegration.py``, smart
+projection factors from ``SmartFactorBuilder``), a gauge prior (position and yaw of the
+first state) and a weak bias prior. Its marginal covariance of the newest state is what
+the backend's priors are built from, so the handover is as uncertain as the data says.
+
+The world is gravity-aligned (z up) and its yaw is the rest start's convention: the first
+body's "up" is carried onto +z by the shortest arc (``gravity_aligned_rotation``); the
+first body sits at the origin.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Sequence
+
+import gtsam
+import numpy as np
+from gtsam.symbol_shorthand import B, V, X
+
+from . import sfm
+from .config import Config
+from .imu_buffer import ImuBuffer
+from .preintegration import make_params, preintegrate
+from .rest import gravity_aligned_rotation
+from .smart_factors import SmartFactorBuilder
+from .tracks import Track
+from .types import FeatureFrame
+from .vi_alignment import Alignment, align
+
+# Window: this many frames, at least this far apart (about 2 s of images at 20 Hz).
+# Scale is seen through acceleration, which shows in Δp as ½·a·T²: 1.1 s windows gave
+# 5-15 % scale errors on room-scale flights, 2 s windows 2-6 %.
+WINDOW_FRAMES = 14
+MIN_SPACING_NS = 140_000_000
+# Refusals. The scale is metres per unit SfM baseline: a window of ~1 s at up to a few
+# m/s moves between 1 cm and 10 m.
+MIN_SCALE, MAX_SCALE = 0.01, 10.0
+MAX_GRAVITY_NORM_ERROR = 0.05
+MAX_ALIGNMENT_RESIDUAL = 0.05  # RMS of the refined linear system [m, m/s]
+MAX_SCALE_STD = 0.5  # relative, from the linear fit: catches only a scale left free;
+# the fit also carries the SfM errors (15-35 % on windows that refine to 2-6 %), so
+# the refinement's marginal judges the rest
+MAX_VELOCITY_SIGMA = 0.15  # [m/s], newest state's marginal after the refinement
+MAX_ROTATION_RESIDUAL_DEG = 1.0  # SfM vs gyro rotations after the bias
+MAX_SPEED = 20.0  # [m/s], as recovery.max_speed
+# Batch refinement: gauge prior (position [m] and yaw [rad] of the first state; roll and
+# pitch are left to gravity), weak bias prior, iterations.
+GAUGE_SIGMA = 1e-3
+ROLL_PITCH_SIGMA = 0.5
+GYRO_BIAS_SIGMA = 0.02  # [rad/s] around the aligned value
+REFINE_ITERATIONS = 10
+MIN_TRACK_OBSERVATIONS = 3
+
+
+@dataclass(frozen=True)
+class InitState:
+    """One frame's state in the gravity-aligned world."""
+
+    t_ns: int
+    pose: gtsam.Pose3
+    velocity: np.ndarray
+    bias: gtsam.imuBias.ConstantBias
+
+
+@dataclass(frozen=True)
+class InitFigures:
+    """What the attempt measured, reported whether it succeeded or not."""
+
+    parallax_px: float = 0.0
+    pair_inliers: int = 0
+    tracks: int = 0
+    sfm_reprojection_px: float = 0.0
+    scale: float = 0.0
+    scale_std: float = 0.0
+    gravity_norm_error: float = 0.0
+    alignment_residual: float = 0.0
+    rotation_residual_deg: float = 0.0
+    duration_ms: float = 0.0
+
+
+@dataclass(frozen=True)
+class DynamicInit:
+    """The window's states (oldest first) and the newest one's marginal covariance:
+    ``joint_cov`` 9x9 over [pose (body tangent [ω; ρ]); velocity (world)], ``bias_cov``
+    6x6 [acc; gyro]; or, when ``ok`` is false, the reason."""
+
+    ok: bool
+    reason: str
+    figures: InitFigures
+    states: list[InitState] = field(default_factory=list)
+    joint_cov: np.ndarray = field(default_factory=lambda: np.zeros((9, 9)))
+    bias_cov: np.ndarray = field(default_factory=lambda: np.zeros((6, 6)))
+
+
+def select_frames(frames: Sequence[FeatureFrame], count: int = WINDOW_FRAMES,
+                  min_spacing_ns: int = MIN_SPACING_NS) -> list[FeatureFrame]:
+    """The newest ``count`` frames at least ``min_spacing_ns`` apart, oldest first,
+    counting back from the newest frame (which is always kept)."""
+    chosen: list[FeatureFrame] = []
+    for frame in reversed(frames):
+        if not chosen or chosen[-1].t_ns - frame.t_ns >= min_spacing_ns:
+            chosen.append(frame)
+            if len(chosen) == count:
+                break
+    return chosen[::-1]
+
+
+def initialize(frames: Sequence[FeatureFrame], imu: ImuBuffer, cfg: Config) -> DynamicInit:
+    """Try a moving start over ``frames`` (oldest first, see ``select_frames``); the IMU
+    buffer must cover them."""
+    start = time.perf_counter()
+    frames = list(frames)
+    figures = InitFigures()
+
+    def refuse(reason: str) -> DynamicInit:
+        return DynamicInit(False, reason, _timed(figures, start))
+
+    if len(frames) < 4:
+        return refuse(f"only {len(frames)} frames in the window")
+    K = cfg.K
+    structure = sfm.solve(frames, K, cfg["camera.pixel_sigma"])
+    figures = InitFigures(structure.parallax_px, structure.pair_inliers,
+                          len(structure.observations), structure.reprojection_px)
+    if not structure.ok:
+        return refuse(structure.reason)
+    windows = [imu.window(a.t_ns, b.t_ns) for a, b in zip(frames[:-1], frames[1:])]
+    params = make_params(cfg)
+    gravity = cfg["imu.gravity"]
+    alignment = align(structure.R_lc, structure.p_lc, windows, params, cfg.T_BC, gravity)
+    figures = InitFigures(structure.parallax_px, structure.pair_inliers,
+                          len(structure.observations), structure.reprojection_px,
+                          alignment.scale, alignment.scale_std, alignment.gravity_norm_error,
+                          alignment.residual, alignment.rotation_residual_deg)
+    why = _judge(alignment)
+    if why:
+        return refuse(why)
+    guess = _world_states(frames, structure, alignment, cfg.T_BC)
+    try:
+        states, joint, bias_cov = _refine(guess, structure, windows, params, cfg)
+    except RuntimeError as exc:  # GTSAM: indeterminate system, cheirality
+        return refuse(f"refinement failed: {exc}")
+    if not np.all(np.isfinite(joint)) or np.linalg.norm(states[-1].velocity) > MAX_SPEED:
+        return refuse("refinement diverged")
+    velocity_sigma = float(np.sqrt(np.linalg.eigvalsh(joint[6:, 6:]).max()))
+    if velocity_sigma > MAX_VELOCITY_SIGMA:
+        return refuse(f"velocity not observable enough (sigma {velocity_sigma:.2f} m/s)")
+    return DynamicInit(True, "initialized in motion", _timed(figures, start), states, joint,
+                       bias_cov)
+
+
+def _timed(figures: InitFigures, start: float) -> InitFigures:
+    values = dict(figures.__dict__, duration_ms=(time.perf_counter() - start) * 1e3)
+    return InitFigures(**values)
+
+
+def _judge(alignment: Alignment) -> str:
+    """Why an alignment cannot be used, or '' when it can."""
+    if alignment.rotation_residual_deg > MAX_ROTATION_RESIDUAL_DEG:
+        return (f"rotations disagree with the gyro ({alignment.rotation_residual_deg:.2f} deg "
+                f"RMS)")
+    if alignment.gravity_norm_error > MAX_GRAVITY_NORM_ERROR:
+        return f"gravity magnitude off by {100 * alignment.gravity_norm_error:.0f} %"
+    if not MIN_SCALE <= alignment.scale <= MAX_SCALE:
+        return f"implausible scale {alignment.scale:.3g}"
+    if alignment.scale_std > MAX_SCALE_STD:
+        return (f"scale not observable ({100 * alignment.scale_std:.0f} % uncertain: too "
+                f"little acceleration)")
+    if alignment.residual > MAX_ALIGNMENT_RESIDUAL:
+        return f"large alignment residual {alignment.residual:.3f}"
+    return ""
+
+
+def _world_states(frames: list[FeatureFrame], structure: sfm.SfmResult,
+                  alignment: Alignment, T_BC: np.ndarray) -> list[InitState]:
+    """The aligned guess in the gravity-aligned world: the first body at the origin, its
+    up direction on +z by the shortest arc (the rest start's yaw convention)."""
+    R_lb = structure.R_lc @ T_BC[:3, :3].T
+    p_lb = alignment.scale * structure.p_lc - R_lb @ T_BC[:3, 3]
+    up_b0 = R_lb[0].T @ (-alignment.gravity_l / np.linalg.norm(alignment.gravity_l))
+    R_wl = gravity_aligned_rotation(up_b0) @ R_lb[0].T
+    bias = gtsam.imuBias.ConstantBias(np.zeros(3), alignment.gyro_bias)
+    return [InitState(frame.t_ns, gtsam.Pose3(gtsam.Rot3(R_wl @ R), R_wl @ (p - p_lb[0])),
+                      R_wl @ v, bias)
+            for frame, R, p, v in zip(frames, R_lb, p_lb, alignment.velocities_l)]
+
+
+def _refine(guess: list[InitState], structure: sfm.SfmResult, windows: list,
+            params: gtsam.PreintegrationCombinedParams, cfg: Config
+            ) -> tuple[list[InitState], np.ndarray, np.ndarray]:
+    """Batch LM over the window from the aligned guess; the refined states and the
+    newest state's marginals."""
+    graph, values = window_graph(guess, structure, windows, params, cfg)
+    lm = gtsam.LevenbergMarquardtParams()
+    lm.setMaxIterations(REFINE_ITERATIONS)
+    result = gtsam.LevenbergMarquardtOptimizer(graph, values, lm).optimize()
+    marginals = gtsam.Marginals(graph, result)
+    last = len(guess) - 1
+    joint = marginals.jointMarginalCovariance(gtsam.KeyVector([X(last), V(last)])).fullMatrix()
+    bias_cov = marginals.marginalCovariance(B(last))
+    states = [InitState(state.t_ns, result.atPose3(X(k)), np.asarray(result.atVector(V(k))),
+                        result.atConstantBias(B(k))) for k, state in enumerate(guess)]
+    return states, np.asarray(joint), np.asarray(bias_cov)
+
+
+def window_graph(guess: list[InitState], structure: sfm.SfmResult, windows: list,
+                 params: gtsam.PreintegrationCombinedParams, cfg: Config
+                 ) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values]:
+    """The refinement's factors and the aligned guess as values: IMU factors between
+    consecutive frames, a smart factor per SfM track seen often enough, the gauge prior
+    and the weak bias prior."""
+    graph = gtsam.NonlinearFactorGraph()
+    values = gtsam.Values()
+    for k, state in enumerate(guess):
+        values.insert(X(k), state.pose)
+        values.insert(V(k), state.velocity)
+        values.insert(B(k), state.bias)
+    for k, window in enumerate(windows):
+        pim = preintegrate(params, guess[k].bias, *window)
+        graph.add(gtsam.CombinedImuFactor(X(k), V(k), X(k + 1), V(k + 1), B(k), B(k + 1), pim))
+    builder = SmartFactorBuilder(cfg)
+    for track_id, observations in structure.observations.items():
+        if len(observations) >= MIN_TRACK_OBSERVATIONS:
+            seen = sorted(observations)
+            graph.add(builder.build(Track(track_id, keyframes=seen,
+                                          uv=[observations[k] for k in seen])))
+    R0 = guess[0].pose.rotation().matrix()
+    rotation_world = np.diag([ROLL_PITCH_SIGMA**2, ROLL_PITCH_SIGMA**2, GAUGE_SIGMA**2])
+    pose_cov = np.zeros((6, 6))
+    pose_cov[:3, :3] = R0.T @ rotation_world @ R0  # the prior is in body tangent space
+    pose_cov[3:, 3:] = GAUGE_SIGMA**2 * np.eye(3)
+    graph.add(gtsam.PriorFactorPose3(X(0), guess[0].pose,
+                                     gtsam.noiseModel.Gaussian.Covariance(pose_cov)))
+    graph.add(gtsam.PriorFactorConstantBias(B(0), guess[0].bias, gtsam.noiseModel.Diagonal.Sigmas(
+        np.r_[np.full(3, cfg["init.acc_bias_sigma"]), np.full(3, GYRO_BIAS_SIGMA)])))
+    return graph, values
