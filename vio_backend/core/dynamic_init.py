@@ -1,7 +1,7 @@
 """Initialization in motion: the window's states from its images and IMU, or why not.
 
 A rig that is already moving has no rest to start from, so the states of a short window
-of frames (about 1 s) are found as VINS-Mono does (Qin, Li, Shen, T-RO 2018, §V):
+of frames (2-3 s) are found as VINS-Mono does (Qin, Li, Shen, T-RO 2018, §V):
 vision-only structure from motion up to scale (``sfm.py``), then visual-inertial
 alignment for gyro bias, velocities, gravity and scale (``vi_alignment.py``). A solution
 is refused, with the reason, when the window cannot carry it: too little parallax, too
@@ -21,7 +21,7 @@ first body sits at the origin.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Sequence
 
 import gtsam
@@ -38,10 +38,12 @@ from .tracks import Track
 from .types import FeatureFrame
 from .vi_alignment import Alignment, align
 
-# Window: this many frames, at least this far apart (about 2 s of images at 20 Hz).
-# Scale is seen through acceleration, which shows in Δp as ½·a·T²: 1.1 s windows gave
-# 5-15 % scale errors on room-scale flights, 2 s windows 2-6 %.
-WINDOW_FRAMES = 14
+# Window: up to this many frames, at least this far apart (2.85 s of images at 20 Hz).
+# Scale is seen through acceleration, which shows in Δp as ½·a·T²: on room-scale flights
+# with the backend's IMU noise, 2 s windows left the scale 8-9 % uncertain (errors
+# 2.5-13 %), 2.85 s windows 4.5-5 % (errors 1-8.5 %). A shorter window is tried while the
+# longer one is not there yet; the marginal's scale sigma decides whether it is enough.
+WINDOW_FRAMES = 20
 MIN_SPACING_NS = 140_000_000
 # Refusals. The scale is metres per unit SfM baseline: a window of ~1 s at up to a few
 # m/s moves between 1 cm and 10 m.
@@ -52,6 +54,10 @@ MAX_SCALE_STD = 0.5  # relative, from the linear fit: catches only a scale left 
 # the fit also carries the SfM errors (15-35 % on windows that refine to 2-6 %), so
 # the refinement's marginal judges the rest
 MAX_VELOCITY_SIGMA = 0.15  # [m/s], newest state's marginal after the refinement
+# Relative scale sigma from the refinement's marginal (the window's end-to-end distance):
+# above it the window is refused and slides on, so a start several sigma off the true
+# scale cannot happen; 0.1 lets a 2 s room-flight window through.
+MAX_SCALE_SIGMA = 0.10
 MAX_ROTATION_RESIDUAL_DEG = 1.0  # SfM vs gyro rotations after the bias
 MAX_SPEED = 20.0  # [m/s], as recovery.max_speed
 # Batch refinement: gauge prior (position [m] and yaw [rad] of the first state; roll and
@@ -86,6 +92,7 @@ class InitFigures:
     gravity_norm_error: float = 0.0
     alignment_residual: float = 0.0
     rotation_residual_deg: float = 0.0
+    scale_sigma: float = 0.0  # relative, from the refinement's marginal
     duration_ms: float = 0.0
 
 
@@ -152,6 +159,10 @@ def initialize(frames: Sequence[FeatureFrame], imu: ImuBuffer, cfg: Config) -> D
         return refuse(f"refinement failed: {exc}")
     if not np.all(np.isfinite(joint)) or np.linalg.norm(states[-1].velocity) > MAX_SPEED:
         return refuse("refinement diverged")
+    figures = replace(figures, scale_sigma=_scale_sigma(states, joint))
+    if figures.scale_sigma > MAX_SCALE_SIGMA:
+        return refuse(f"scale not observable ({100 * figures.scale_sigma:.0f} % uncertain "
+                      f"after the refinement)")
     velocity_sigma = float(np.sqrt(np.linalg.eigvalsh(joint[6:, 6:]).max()))
     if velocity_sigma > MAX_VELOCITY_SIGMA:
         return refuse(f"velocity not observable enough (sigma {velocity_sigma:.2f} m/s)")
@@ -160,8 +171,21 @@ def initialize(frames: Sequence[FeatureFrame], imu: ImuBuffer, cfg: Config) -> D
 
 
 def _timed(figures: InitFigures, start: float) -> InitFigures:
-    values = dict(figures.__dict__, duration_ms=(time.perf_counter() - start) * 1e3)
-    return InitFigures(**values)
+    return replace(figures, duration_ms=(time.perf_counter() - start) * 1e3)
+
+
+def _scale_sigma(states: list[InitState], joint: np.ndarray) -> float:
+    """Relative sigma of the distance travelled over the window: the newest position's
+    marginal along the displacement (the first position is the gauge, held fixed), over
+    the distance. Scale is the one direction the IMU alone fixes, so this is its sigma."""
+    shift = np.asarray(states[-1].pose.translation()) - np.asarray(states[0].pose.translation())
+    distance = float(np.linalg.norm(shift))
+    if distance <= 0.0:
+        return np.inf
+    R = states[-1].pose.rotation().matrix()
+    world = R @ joint[3:6, 3:6] @ R.T  # the pose's tangent translation is in the body frame
+    u = shift / distance
+    return float(np.sqrt(max(u @ world @ u, 0.0)) / distance)
 
 
 def _judge(alignment: Alignment) -> str:
@@ -199,11 +223,17 @@ def _refine(guess: list[InitState], structure: sfm.SfmResult, windows: list,
             params: gtsam.PreintegrationCombinedParams, cfg: Config
             ) -> tuple[list[InitState], np.ndarray, np.ndarray]:
     """Batch LM over the window from the aligned guess; the refined states and the
-    newest state's marginals."""
-    graph, values = window_graph(guess, structure, windows, params, cfg)
-    lm = gtsam.LevenbergMarquardtParams()
-    lm.setMaxIterations(REFINE_ITERATIONS)
-    result = gtsam.LevenbergMarquardtOptimizer(graph, values, lm).optimize()
+    newest state's marginals. Observations the solution reprojects beyond
+    ``tracks.outlier_gate_sigma`` are dropped and the window solved once more: the SfM's
+    RANSAC thresholds (several pixels) let wrong matches through that still pull the
+    scale (10 % outliers moved it by 2.4 sigma before this)."""
+    observations = structure.observations
+    graph, values = window_graph(guess, observations, windows, params, cfg)
+    result = _optimize(graph, values)
+    kept = _gated(observations, result, SmartFactorBuilder(cfg), cfg["tracks.outlier_gate_sigma"])
+    if sum(map(len, kept.values())) < sum(map(len, observations.values())):
+        graph, _ = window_graph(guess, kept, windows, params, cfg)
+        result = _optimize(graph, result)
     marginals = gtsam.Marginals(graph, result)
     last = len(guess) - 1
     joint = marginals.jointMarginalCovariance(gtsam.KeyVector([X(last), V(last)])).fullMatrix()
@@ -213,7 +243,33 @@ def _refine(guess: list[InitState], structure: sfm.SfmResult, windows: list,
     return states, np.asarray(joint), np.asarray(bias_cov)
 
 
-def window_graph(guess: list[InitState], structure: sfm.SfmResult, windows: list,
+def _optimize(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values) -> gtsam.Values:
+    lm = gtsam.LevenbergMarquardtParams()
+    lm.setMaxIterations(REFINE_ITERATIONS)
+    return gtsam.LevenbergMarquardtOptimizer(graph, values, lm).optimize()
+
+
+def _gated(observations: dict[int, dict[int, np.ndarray]], values: gtsam.Values,
+           builder: SmartFactorBuilder, gate: float) -> dict[int, dict[int, np.ndarray]]:
+    """Each track's observations within ``gate`` whitened pixels of the refined solution
+    (a track that cannot be triangulated keeps none)."""
+    kept: dict[int, dict[int, np.ndarray]] = {}
+    for track_id, seen in observations.items():
+        if len(seen) < MIN_TRACK_OBSERVATIONS:
+            continue
+        frames = sorted(seen)
+        check = builder.reprojection(Track(track_id, keyframes=frames,
+                                           uv=[seen[k] for k in frames]), values)
+        if check.point_W is None:
+            continue
+        inside = {k: seen[k] for k, error in zip(frames, check.whitened) if error <= gate}
+        if len(inside) >= MIN_TRACK_OBSERVATIONS:
+            kept[track_id] = inside
+    return kept
+
+
+def window_graph(guess: list[InitState], observations: dict[int, dict[int, np.ndarray]],
+                 windows: list,
                  params: gtsam.PreintegrationCombinedParams, cfg: Config
                  ) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values]:
     """The refinement's factors and the aligned guess as values: IMU factors between
@@ -229,11 +285,11 @@ def window_graph(guess: list[InitState], structure: sfm.SfmResult, windows: list
         pim = preintegrate(params, guess[k].bias, *window)
         graph.add(gtsam.CombinedImuFactor(X(k), V(k), X(k + 1), V(k + 1), B(k), B(k + 1), pim))
     builder = SmartFactorBuilder(cfg)
-    for track_id, observations in structure.observations.items():
-        if len(observations) >= MIN_TRACK_OBSERVATIONS:
-            seen = sorted(observations)
-            graph.add(builder.build(Track(track_id, keyframes=seen,
-                                          uv=[observations[k] for k in seen])))
+    for track_id, seen in observations.items():
+        if len(seen) >= MIN_TRACK_OBSERVATIONS:
+            frames = sorted(seen)
+            graph.add(builder.build(Track(track_id, keyframes=frames,
+                                          uv=[seen[k] for k in frames])))
     R0 = guess[0].pose.rotation().matrix()
     rotation_world = np.diag([ROLL_PITCH_SIGMA**2, ROLL_PITCH_SIGMA**2, GAUGE_SIGMA**2])
     pose_cov = np.zeros((6, 6))
