@@ -55,6 +55,8 @@ vio_backend:
       - 480.0
       pixel_sigma: 1.0
     init:
+      mode: auto
+      motion_retry_s: 0.5
       rest_window_s: 1.0
       acc_norm_tolerance: 0.25
       acc_mean_drift: 0.15

@@ -99,9 +99,10 @@ def test_long_static_start_stays_well_posed():
 
 
 def test_waits_for_rest_and_says_why():
+    """With init.mode rest, a bag that is moving from its first second never starts."""
     recording = synthetic_recording(CFG, TrackParams(), seed=6, duration_s=6.0,
                                     spec=MotionSpec(static_s=0.0, ramp_s=0.5))
-    estimator = Estimator(CFG)
+    estimator = Estimator(Config({"init.mode": "rest"}))
     outputs = feed.run(estimator, recording)
     assert outputs == []
     assert estimator.state == TrackingState.WAITING_FOR_REST

@@ -163,6 +163,9 @@ def _final_state(estimator: Estimator, adapter: InputAdapter) -> dict[str, Any]:
                              "estimator": asdict(estimator.stats),
                              "inputs": asdict(adapter.counters),
                              "imu_buffer": asdict(estimator.imu.counters)}
+    info = estimator.init_info
+    state["init_mode_used"] = info.mode_used if info is not None else None
+    state["init"] = asdict(info) if info is not None else None
     if estimator.latest is not None:
         nav = estimator.nav_estimate()
         state.update(t_ns=nav.t_ns, position_m=nav.p_WB, velocity_mps=nav.v_W,

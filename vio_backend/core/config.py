@@ -102,7 +102,13 @@ PARAMETERS: tuple[ParamSpec, ...] = (
        "Distortion coefficients (radtan k1 k2 p1 p2; equidistant k1..k4).", length=4),
     _p("camera.resolution", [752.0, 480.0], "Image width, height [px].", length=2),
     _p("camera.pixel_sigma", 1.0, "Feature measurement noise [px].", min=1e-3, max=100.0),
-    # --- Static initialization ---
+    # --- Initialization ---
+    _p("init.mode", "auto", "How the estimator starts (and restarts after a reset): 'rest' "
+       "from a rest the images confirm (or the IMU alone, without images); 'motion' from a "
+       "window of moving frames (structure from motion aligned with the IMU); 'auto' from "
+       "whichever of the two is confirmed first.", choices=("auto", "rest", "motion")),
+    _p("init.motion_retry_s", 0.5, "While waiting, a start in motion is tried at most this "
+       "often (each try costs a few hundred ms) [s].", min=0.0, max=10.0),
     _p("init.rest_window_s", 1.0, "Length of IMU data that must look static before the "
        "estimator initializes from it [s].", min=0.2, max=30.0),
     _p("init.acc_norm_tolerance", 0.25, "At rest the mean specific-force norm is within this "

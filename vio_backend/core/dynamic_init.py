@@ -45,6 +45,10 @@ from .vi_alignment import Alignment, align
 # longer one is not there yet; the marginal's scale sigma decides whether it is enough.
 WINDOW_FRAMES = 20
 MIN_SPACING_NS = 140_000_000
+# The estimator tries a start in motion once its recent frames span this long (shorter
+# windows are refused for their scale sigma anyway), over frames of up to WINDOW_SPAN_NS.
+MIN_WINDOW_NS = 1_500_000_000
+WINDOW_SPAN_NS = 3_000_000_000
 # Refusals. The scale is metres per unit SfM baseline: a window of ~1 s at up to a few
 # m/s moves between 1 cm and 10 m.
 MIN_SCALE, MAX_SCALE = 0.01, 10.0

@@ -4,9 +4,11 @@ This is the one object every host drives (the rclpy node, the offline replay, th
 so the node and the replay cannot drift apart. It owns the order of operations:
 
 1. IMU samples go into a buffer; feature frames wait until the IMU covers their stamp.
-2. Before initialization, each frame asks the rest detector about the last IMU window.
-   At rest: gravity gives roll and pitch, the mean gyro gives the bias; yaw and position
-   start at zero.
+2. Before initialization (``init.mode``), each frame asks the rest detector about the
+   last IMU window. At rest: gravity gives roll and pitch, the mean gyro gives the bias;
+   yaw and position start at zero. Otherwise the recent frames are kept, and every
+   ``init.motion_retry_s`` a start in motion is tried on them (``dynamic_init.py``): the
+   graph then starts at the newest frame with priors from the window's marginal.
 3. After it, the keyframe policy picks frames. Each keyframe adds a pose, a velocity and a
    bias, one CombinedImuFactor preintegrated from the newest bias estimate, and one smart
    factor per track that has enough observations and parallax.
@@ -25,6 +27,7 @@ import gtsam
 import numpy as np
 from gtsam.symbol_shorthand import B, V, X
 
+from . import dynamic_init
 from .config import Config
 from .isam2_backend import Isam2Backend, SolverError
 from .keyframes import KeyframeDecision, KeyframePolicy
@@ -32,9 +35,10 @@ from .imu_buffer import ImuBuffer
 from .preintegration import bridge_params, make_params, preintegrate
 from .propagation import ImuPropagator
 from .relocalize import locate
-from .rest import RestDetector, gravity_aligned_rotation
+from .rest import RestCheck, RestDetector, gravity_aligned_rotation
 from .track_factors import TrackFactors
-from .types import EstimatorStats, FeatureFrame, ImuSample, NavEstimate, TrackingState
+from .types import (EstimatorStats, FeatureFrame, ImuSample, InitInfo, NavEstimate,
+                    TrackingState)
 
 # Extra solver iterations for a keyframe that bridges an IMU gap: its prediction can be
 # far off (metres after 1 s), and one Gauss-Newton step leaves the next few keyframes off.
@@ -121,6 +125,14 @@ class Estimator:
         self._last_vision_ns: int | None = None
         self._next_index = 0
         self._rest_window_ns = int(cfg["init.rest_window_s"] * 1e9)
+        # while waiting: the recent frames a start in motion is tried on, when it may be
+        # tried next, when the wait began and how many tries it took
+        self._init_frames: deque[FeatureFrame] = deque()
+        self._next_motion_try_ns: int | None = None
+        self._waiting_since_ns: int | None = None
+        self._motion_attempts = 0
+        self._motion_reason = ""
+        self.init_info: InitInfo | None = None  # how the running graph was started
         self._reorder_ns = int(cfg["imu.reorder_window_s"] * 1e9)
         gyro_var = (cfg["imu.noise_inflation"] * cfg["imu.gyroscope_noise_density"]) ** 2
         self._gyro_rate_var = gyro_var * cfg["imu.rate_hz"]
@@ -142,13 +154,16 @@ class Estimator:
         return self._drain()
 
     def reset(self, reason: str) -> None:
-        """Forget everything and wait for rest again (time jumped back, or a user asked)."""
+        """Forget everything and wait for a start again (time jumped back, or a user
+        asked): from rest or from motion, as ``init.mode`` allows."""
         self.stats.resets += 1
         self.imu.clear()
         self.rest.clear()
         self.vision.clear()
         self.policy.reset()
         self._pending.clear()
+        self._clear_init_window()
+        self.init_info = None
         self._backend = None
         self._last = None
         self._previous = None
@@ -199,14 +214,43 @@ class Estimator:
         return self._add_keyframe(frame, decision)
 
     def _try_initialize(self, frame: FeatureFrame) -> KeyframeOutput | None:
-        t_ns, acc, gyro = self.imu.samples_since(frame.t_ns - self._rest_window_ns)
-        keep = t_ns <= frame.t_ns
-        check = self.rest.check(t_ns[keep], acc[keep], gyro[keep])
-        if not check.at_rest:
-            self.state = TrackingState.WAITING_FOR_REST
+        """Start the graph at ``frame`` from rest or from motion (``init.mode``; 'auto'
+        takes whichever is confirmed first, rest being checked first as it is cheap), or
+        say why not yet."""
+        mode = self.cfg["init.mode"]
+        if self._waiting_since_ns is None:
+            self._waiting_since_ns = frame.t_ns
+        check: RestCheck | None = None
+        if mode != "motion":
+            t_ns, acc, gyro = self.imu.samples_since(frame.t_ns - self._rest_window_ns)
+            keep = t_ns <= frame.t_ns
+            check = self.rest.check(t_ns[keep], acc[keep], gyro[keep])
+            if check.at_rest:
+                return self._start_at_rest(frame, check)
+        self._init_frames.append(frame)
+        while frame.t_ns - self._init_frames[0].t_ns > dynamic_init.WINDOW_SPAN_NS:
+            self._init_frames.popleft()
+        motion_reason = ""
+        if mode != "rest":
+            output, motion_reason = self._try_motion(frame)
+            if output is not None:
+                return output
+        self.state = TrackingState.WAITING_FOR_REST
+        if mode == "rest":
             self.reason = f"waiting for the rig to rest: {check.reason}"
-            self.imu.consume_until(frame.t_ns - self._rest_window_ns)
-            return None
+        elif mode == "motion":
+            self.reason = f"waiting for motion: {motion_reason}"
+        else:
+            self.reason = f"waiting for motion or rest: {motion_reason}; rest: {check.reason}"
+        # the IMU behind the window's oldest frame is still needed by a start in motion
+        keep_from = frame.t_ns - self._rest_window_ns
+        if mode != "rest":
+            keep_from = min(keep_from, self._init_frames[0].t_ns)
+        self.imu.consume_until(keep_from)
+        return None
+
+    def _start_at_rest(self, frame: FeatureFrame, check: RestCheck) -> KeyframeOutput:
+        """The rest start: gravity gives roll and pitch, the mean gyro the bias."""
         start = time.perf_counter()
         cfg = self.cfg
         R = gravity_aligned_rotation(check.mean_acc)
@@ -230,14 +274,73 @@ class Estimator:
         self._backend = self._backend_factory(cfg)
         self._next_index = 0
         state = _Last(frame.t_ns, pose, np.zeros(3), bias, pose_cov, vel_cov)
-        output = self._start_graph(state, bias_sigmas, frame, start,
+        self.init_info = InitInfo("rest" if check.by_images else "rest (IMU only)",
+                                  frame.t_ns, self._waited_s(frame))
+        output = self._start_graph(state, np.diag(bias_sigmas**2), frame, start,
                                    f"initialized {check.reason}")
+        self._clear_init_window()
         self.imu.consume_until(frame.t_ns)
         return output
 
-    def _start_graph(self, state: _Last, bias_sigmas: np.ndarray, frame: FeatureFrame | None,
+    def _try_motion(self, frame: FeatureFrame) -> tuple[KeyframeOutput | None, str]:
+        """A start in motion over the recent frames, at most every ``init.motion_retry_s``
+        once they span ``dynamic_init.MIN_WINDOW_NS``; the output, or why there is none."""
+        frames = self._init_frames
+        span_ns = frame.t_ns - frames[0].t_ns
+        if span_ns < dynamic_init.MIN_WINDOW_NS:
+            return None, (f"{span_ns * 1e-9:.1f} s of moving frames of the "
+                          f"{dynamic_init.MIN_WINDOW_NS * 1e-9:.1f} s needed")
+        if self._next_motion_try_ns is not None and frame.t_ns < self._next_motion_try_ns:
+            return None, self._motion_reason
+        self._next_motion_try_ns = frame.t_ns + int(self.cfg["init.motion_retry_s"] * 1e9)
+        self._motion_attempts += 1
+        start = time.perf_counter()
+        window = dynamic_init.select_frames(list(frames))
+        result = dynamic_init.initialize(window, self.imu, self.cfg)
+        if not result.ok:
+            self._motion_reason = result.reason
+            return None, result.reason
+        return self._start_in_motion(frame, window, result, start), result.reason
+
+    def _start_in_motion(self, frame: FeatureFrame, window: list[FeatureFrame],
+                         result: dynamic_init.DynamicInit, start: float) -> KeyframeOutput:
+        """The graph's first state is the window's newest, with priors from the
+        refinement's marginal (pose and velocity blocks, and the bias)."""
+        newest = result.states[-1]
+        joint = result.joint_cov
+        state = _Last(frame.t_ns, newest.pose, newest.velocity, newest.bias, joint[:6, :6],
+                      joint[6:, 6:])
+        figures = result.figures
+        self.init_info = InitInfo(
+            "motion", frame.t_ns, self._waited_s(frame), figures.scale, figures.scale_sigma,
+            figures.gravity_norm_error, figures.alignment_residual, figures.pair_inliers,
+            figures.tracks, (window[-1].t_ns - window[0].t_ns) * 1e-9, self._motion_attempts,
+            figures.duration_ms)
+        self._backend = self._backend_factory(self.cfg)
+        self._next_index = 0
+        output = self._start_graph(state, result.bias_cov, frame, start,
+                                   f"initialized in motion (scale {figures.scale:.3g}, "
+                                   f"sigma {100 * figures.scale_sigma:.0f} %)")
+        self._clear_init_window()
+        self.imu.consume_until(frame.t_ns)
+        return output
+
+    def _waited_s(self, frame: FeatureFrame) -> float:
+        since = self._waiting_since_ns if self._waiting_since_ns is not None else frame.t_ns
+        return (frame.t_ns - since) * 1e-9
+
+    def _clear_init_window(self) -> None:
+        self._init_frames.clear()
+        self._next_motion_try_ns = None
+        self._waiting_since_ns = None
+        self._motion_attempts = 0
+        self._motion_reason = ""
+
+    def _start_graph(self, state: _Last, bias_cov: np.ndarray, frame: FeatureFrame | None,
                      start: float, reason: str) -> KeyframeOutput:
-        """First keyframe of a (new) graph: priors from ``state``."""
+        """First keyframe of a (new) graph: priors from ``state`` and the 6x6 bias
+        covariance [acc; gyro]. The pose and velocity priors take the two marginal
+        blocks; a correlation between them is not carried."""
         k = self._next_index
         self._next_index += 1
         factors = gtsam.NonlinearFactorGraph()
@@ -246,7 +349,7 @@ class Estimator:
         factors.add(gtsam.PriorFactorVector(V(k), state.velocity,
                                             gtsam.noiseModel.Gaussian.Covariance(state.vel_cov)))
         factors.add(gtsam.PriorFactorConstantBias(
-            B(k), state.bias, gtsam.noiseModel.Diagonal.Sigmas(bias_sigmas)))
+            B(k), state.bias, gtsam.noiseModel.Gaussian.Covariance(bias_cov)))
         values = gtsam.Values()
         values.insert(X(k), state.pose)
         values.insert(V(k), state.velocity)
@@ -525,7 +628,7 @@ class Estimator:
         self._recovered_at = self._next_index
         try:
             self._backend = self._backend_factory(self.cfg)
-            output = self._start_graph(state, bias_sigmas, frame, start, reason)
+            output = self._start_graph(state, np.diag(bias_sigmas**2), frame, start, reason)
         except SolverError as exc:
             # keep the propagated state, but the solved marginal: the next try inflates
             # from it again instead of compounding

@@ -105,3 +105,29 @@ class EstimatorStats:
     tracks_in_graph: int = 0
     last_solve_ms: float = 0.0
     last_error: str = ""
+
+
+@dataclass(frozen=True)
+class InitInfo:
+    """How the running graph was started, for diagnostics and metrics.
+
+    ``mode_used`` is "rest", "rest (IMU only)" or "motion"; ``t_ns`` the stamp of the
+    first state; ``waited_s`` the time from the first image after the (re)start to it.
+    The alignment figures are those of a moving start (None after a rest start): the
+    metric scale [m per SfM unit] and its relative sigma from the refinement, the relative
+    error of the free linear fit's |g|, the RMS alignment residual, the inliers of the
+    two-view pair, the tracks of the window, its length, and the attempts it took.
+    """
+
+    mode_used: str
+    t_ns: int
+    waited_s: float
+    scale: float | None = None
+    scale_sigma: float | None = None
+    gravity_norm_error: float | None = None
+    alignment_residual: float | None = None
+    pair_inliers: int | None = None
+    tracks: int | None = None
+    window_s: float | None = None
+    attempts: int | None = None
+    duration_ms: float | None = None

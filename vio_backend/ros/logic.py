@@ -26,7 +26,7 @@ from ..core.config import Config, ConfigError
 from ..core.covariance import odometry_covariances
 from ..core.estimator import Estimator, KeyframeOutput
 from ..core.geometry import rot_to_quat
-from ..core.types import NavEstimate, TrackingState
+from ..core.types import InitInfo, NavEstimate, TrackingState
 from ..io.inputs import InputAdapter
 from ..io.messages import (DIAGNOSTIC_ERROR, DIAGNOSTIC_OK, DIAGNOSTIC_WARN, DiagnosticReport,
                            MessageTypes, diagnostic_array_msg, odometry_msg, path_msg,
@@ -281,6 +281,7 @@ class NodeLogic:
             ("solver_failures", stats.solver_failures),
             ("divergences", stats.divergences),
             ("resets", stats.resets),
+            *_init_values(est.init_info),
             ("outliers_rejected", stats.outliers_rejected),
             ("zero_velocity_updates", stats.zero_velocity_updates),
             # the estimator's answer to IMU gaps: bridged (tracks kept) or restarted
@@ -310,3 +311,20 @@ class NodeLogic:
     def diagnostics(self) -> Any:
         """diagnostic_msgs/DiagnosticArray with :meth:`report`, at the newest data stamp."""
         return diagnostic_array_msg(self.types, self._last_data_ns, [self.report()])
+
+
+def _init_values(info: InitInfo | None) -> list[tuple[str, Any]]:
+    """How the running graph was started: the mode, when, and a moving start's figures."""
+    if info is None:
+        return [("init_mode_used", "n/a")]
+    values: list[tuple[str, Any]] = [("init_mode_used", info.mode_used),
+                                     ("init_t_s", f"{info.t_ns * 1e-9:.3f}"),
+                                     ("init_waited_s", f"{info.waited_s:.2f}")]
+    if info.scale is not None:
+        values += [("init_scale", f"{info.scale:.4g}"),
+                   ("init_scale_sigma", f"{info.scale_sigma:.3f}"),
+                   ("init_gravity_norm_error", f"{info.gravity_norm_error:.4f}"),
+                   ("init_alignment_residual", f"{info.alignment_residual:.4f}"),
+                   ("init_pair_inliers", info.pair_inliers),
+                   ("init_tracks", info.tracks)]
+    return values

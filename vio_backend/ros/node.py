@@ -173,10 +173,10 @@ class VioNode(Node):
         self._publish(self.logic.on_features(msg))
 
     def _on_reset(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
-        self.get_logger().warning("reset requested: the estimator waits for rest again")
+        self.get_logger().warning("reset requested: the estimator starts again from rest or motion")
         self._publish(self.logic.reset("reset requested via ~/reset"))
         response.success = True
-        response.message = "estimator reset; waiting for rest"
+        response.message = "estimator reset; waiting for rest or motion"
         return response
 
     # ------------------------------------------------------------------ outputs

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import shutil
+from dataclasses import replace
 import sys
 from pathlib import Path
 
@@ -26,7 +27,7 @@ from .faults import (FaultContext, FaultSpec, apply_file_faults, apply_stream_fa
                      describe_faults, parse_fault, write_fault_record)
 from .features import TrackParams
 from .imu import DEFAULT_ACC_BIAS, DEFAULT_GYRO_BIAS
-from .trajectory import MotionSpec
+from .trajectory import MotionSpec, flight
 
 PROG = "vio-backend simulate"
 EXIT_UNUSABLE = 2
@@ -73,6 +74,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                                                       "[m/s^2]")
     parser.add_argument("--static-start", type=float, default=MotionSpec().static_s,
                         metavar="S", help="synthetic: rest at the start [s] (default 3)")
+    parser.add_argument("--moving-start", action="store_true",
+                        help="synthetic: already in full motion at the first sample (no "
+                             "rest, no ramp; --static-start 0 ramps up from rest instead)")
+    parser.add_argument("--speed-scale", type=float, default=1.0, metavar="F",
+                        help="synthetic: scale the flight's positions, so its speeds and "
+                             "accelerations (1 flies at up to about 1.5 m/s; default 1)")
+    parser.add_argument("--rotation-scale", type=float, default=1.0, metavar="F",
+                        help="synthetic: scale its yaw, pitch and roll swings (1 turns at "
+                             "up to about 1.1 rad/s, 0.2 gently; default 1)")
     parser.add_argument("--rest", type=float, nargs=2, metavar=("START", "DURATION"),
                         help="synthetic: also rest for DURATION s from START s")
     parser.add_argument("--config", type=Path, metavar="FILE",
@@ -94,8 +104,13 @@ def _record(args: argparse.Namespace, cfg: object, params: TrackParams) -> Recor
     if args.euroc is not None:
         return euroc_recording(args.euroc, cfg, params, args.seed, args.start_offset,
                                args.duration)
-    spec = MotionSpec(static_s=args.static_start,
-                      rest=None if args.rest is None else (args.rest[0], args.rest[1]))
+    if args.moving_start and args.static_start != MotionSpec().static_s:
+        raise ValueError("--moving-start and --static-start exclude each other")
+    if args.speed_scale <= 0 or args.rotation_scale < 0:
+        raise ValueError("--speed-scale must be > 0 and --rotation-scale >= 0")
+    spec = replace(flight(args.speed_scale, args.rotation_scale, args.moving_start,
+                          args.static_start),
+                   rest=None if args.rest is None else (args.rest[0], args.rest[1]))
     return synthetic_recording(cfg, params, args.seed,
                                60.0 if args.duration is None else args.duration, spec,
                                args.imu_noise, tuple(args.gyro_bias), tuple(args.acc_bias))

@@ -20,7 +20,7 @@ Shape of the motion:
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -65,6 +65,24 @@ class MotionSpec:
     roll: Terms = (Sinusoid(0.10, 0.23, 0.9),)
     rest: tuple[float, float] | None = None  # (start_s, duration_s) of a rest, if any
     rest_transition_s: float = 1.5
+
+
+def flight(speed_scale: float = 1.0, rotation_scale: float = 1.0,
+           moving_start: bool = False, static_s: float = MotionSpec.static_s) -> MotionSpec:
+    """The default room flight with its positions scaled by ``speed_scale`` (speed and
+    acceleration scale with them; 1 is up to about 1.5 m/s) and its yaw, pitch and roll
+    swings by ``rotation_scale`` (1 is up to about 1.1 rad/s). ``moving_start`` puts the
+    ramp before t = 0, so the first sample is already in full motion (``static_s`` 0 is
+    not that: it ramps up from rest over ``ramp_s``)."""
+    spec = MotionSpec(static_s=-MotionSpec.ramp_s if moving_start else static_s)
+
+    def scaled(terms: Terms, factor: float) -> Terms:
+        return tuple(replace(term, amplitude=term.amplitude * factor) for term in terms)
+
+    return replace(spec, x=scaled(spec.x, speed_scale), y=scaled(spec.y, speed_scale),
+                   z=scaled(spec.z, speed_scale), yaw=scaled(spec.yaw, rotation_scale),
+                   pitch=scaled(spec.pitch, rotation_scale),
+                   roll=scaled(spec.roll, rotation_scale))
 
 
 @dataclass(frozen=True)
