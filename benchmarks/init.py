@@ -1,0 +1,102 @@
+"""Starts in motion on synthetic flights: time to init, handover errors and run ATE
+against the same flight started from a 3 s rest (its moving part, so the rest's own
+near-zero error does not flatter it).
+
+    python benchmarks/init.py [--out init.json] [--seeds 1 2] [--duration 20]
+
+Each cell is one flight (speed scale, tracks per frame, seed) started in full motion; the
+rest start is the same path with a 3 s rest time-warped in before it. Prints a table and
+writes it as JSON.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+from vio_backend.core.config import Config
+from vio_backend.core.estimator import Estimator
+from vio_backend.eval.metrics import ate
+from vio_backend.replay import trajectory_of
+from vio_backend.sim import feed
+from vio_backend.sim.bag_maker import synthetic_recording
+from vio_backend.sim.features import TrackParams
+from vio_backend.sim.trajectory import NS_PER_S, flight
+
+REST_S = 3.0
+
+
+def handover(output, recording) -> tuple[float, float]:
+    """Velocity error [m/s] (body frame) and tilt error [deg] of the first state."""
+    est, gt = output.estimate, recording.groundtruth
+    j = int(np.searchsorted(gt.t_ns, est.t_ns))
+    R_true = gt.interpolate(gt.t_ns[j:j + 1]).rotations()[0]
+    dv = float(np.linalg.norm(est.R_WB.T @ est.v_W - R_true.T @ gt.velocities[j]))
+    up = np.array([0.0, 0.0, 1.0])
+    return dv, float(np.degrees(np.arccos(np.clip((est.R_WB.T @ up) @ (R_true.T @ up), -1, 1))))
+
+
+def cell(cfg: Config, speed: float, tracks: int, seed: int, duration: float) -> dict:
+    params = TrackParams(target_per_frame=tracks)
+    moving = synthetic_recording(cfg, params, seed, duration, flight(speed, moving_start=True))
+    estimator = Estimator(cfg)
+    wall = time.perf_counter()
+    outputs = feed.run(estimator, moving)
+    row = {"speed_scale": speed, "tracks": tracks, "seed": seed,
+           "wall_s": round(time.perf_counter() - wall, 1)}
+    info = estimator.init_info
+    if info is None or not outputs:
+        return row | {"init": None, "reason": estimator.reason}
+    dv, tilt = handover(outputs[0], moving)
+    row |= {"init": info.mode_used,
+            "time_to_init_s": (outputs[0].estimate.t_ns - moving.frames[0].t_ns) / NS_PER_S,
+            "attempts": info.attempts, "attempt_ms": info.duration_ms,
+            "scale_sigma": info.scale_sigma, "velocity_error": dv, "gravity_error_deg": tilt,
+            "ate_m": ate(trajectory_of(outputs), moving.groundtruth).rmse_m}
+    rested = synthetic_recording(cfg, params, seed, duration + REST_S,
+                                 replace(flight(speed, moving_start=True), rest=(0.0, REST_S)))
+    rest_outputs = feed.run(Estimator(cfg), rested)
+    after_rest = rested.imu_t_ns[0] + int(REST_S * NS_PER_S)
+    row["rest_start_ate_m"] = ate(trajectory_of(
+        [o for o in rest_outputs if o.estimate.t_ns >= after_rest]), rested.groundtruth).rmse_m
+    row["ate_ratio"] = row["ate_m"] / row["rest_start_ate_m"]
+    return row
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--out", type=Path, default=Path("init.json"))
+    parser.add_argument("--seeds", type=int, nargs="+", default=[1, 2])
+    parser.add_argument("--speeds", type=float, nargs="+", default=[0.5, 1.0])
+    parser.add_argument("--tracks", type=int, nargs="+", default=[30, 100])
+    parser.add_argument("--duration", type=float, default=20.0)
+    parser.add_argument("--backend", default="isam2", choices=("isam2", "fixed_lag"))
+    args = parser.parse_args()
+    cfg = Config({"backend": args.backend})
+    rows = []
+    print("speed tracks seed | init  t_init attempts ms/attempt | scale_sigma dv[m/s] "
+          "tilt[deg] | ATE  rest-ATE ratio")
+    for speed in args.speeds:
+        for tracks in args.tracks:
+            for seed in args.seeds:
+                row = cell(cfg, speed, tracks, seed, args.duration)
+                rows.append(row)
+                if row["init"] is None:
+                    print(f"{speed:5.2f} {tracks:6d} {seed:4d} | none: {row['reason']}")
+                    continue
+                print(f"{speed:5.2f} {tracks:6d} {seed:4d} | {row['init']:6s} "
+                      f"{row['time_to_init_s']:5.2f} {row['attempts']:8d} "
+                      f"{row['attempt_ms']:10.0f} | {row['scale_sigma']:11.3f} "
+                      f"{row['velocity_error']:7.3f} {row['gravity_error_deg']:9.2f} | "
+                      f"{row['ate_m']:.3f} {row['rest_start_ate_m']:.3f} "
+                      f"{row['ate_ratio']:5.2f}", flush=True)
+    args.out.write_text(json.dumps({"backend": args.backend, "duration_s": args.duration,
+                                    "cells": rows}, indent=1))
+
+
+if __name__ == "__main__":
+    main()
