@@ -55,15 +55,20 @@ def flight(spec: MotionSpec, seed: int,
     return imu, frames, np.linalg.norm(state.v_W, axis=1)
 
 
-def checks(imu: ImuSeries, frames: list[FeatureFrame], images: bool) -> list[RestCheck]:
-    """The detector's answer at every image, as the estimator asks it before starting."""
+def checks(imu: ImuSeries, frames: list[FeatureFrame], images: bool,
+           in_flight: bool = False) -> list[RestCheck]:
+    """The detector's answer at every image, as the estimator asks it before starting
+    (or, ``in_flight``, as it asks for a zero-velocity update: with the gyro bias known,
+    here the true one)."""
     detector = RestDetector(CFG)
     out = []
     for frame in frames:
         if images:
             detector.add_frame(frame)
         keep = (imu.t_ns > frame.t_ns - detector.window_ns) & (imu.t_ns <= frame.t_ns)
-        out.append(detector.check(imu.t_ns[keep], imu.acc[keep], imu.gyro[keep]))
+        bias = imu.bias_gyro[keep].mean(axis=0) if in_flight and keep.any() else None
+        out.append(detector.check(imu.t_ns[keep], imu.acc[keep], imu.gyro[keep],
+                                  gyro_bias=bias))
     return out
 
 
@@ -83,6 +88,43 @@ def test_a_slow_cruise_is_never_rest_with_images(speed, seed):
     print(f"{speed} m/s: IMU alone fooled in {fooled}/{len(frames)} windows; with images "
           f"never; smallest flow {min(flows):.1f} px")
     assert len(flows) > 0.9 * len(frames) - 20  # every window covered by images is judged
+
+
+@pytest.mark.parametrize("speed, seed", [(0.35, 1), (0.6, 2)])
+def test_in_flight_a_slow_cruise_is_never_rest_either(speed, seed):
+    """In flight the gyro's rotation is taken out of the tracks: the cruise's translation
+    still shows."""
+    imu, frames, _ = flight(cruise_spec(speed), seed)
+    seeing = checks(imu, frames, images=True, in_flight=True)
+    assert not any(c.at_rest for c in seeing)
+    flows = [c.flow_px for c in seeing if c.flow_px is not None]
+    print(f"{speed} m/s in flight: smallest flow {min(flows):.1f} px")
+    assert len(flows) > 0.9 * len(frames) - 20
+
+
+def test_in_flight_a_rest_that_tilts_is_rest():
+    """A rig on the ground that sways by half a degree (rotors spinning up) moves the
+    tracks by a few pixels and the camera by well under a millimetre: without the gyro's
+    rotation taken out that reads as motion, with it as the rest it is."""
+    spec = MotionSpec(static_s=-1.0, ramp_s=1.0, x=(), y=(), z=(), yaw=(),
+                      pitch=(Sinusoid(0.008, 0.2),), roll=(Sinusoid(0.006, 0.15, 0.3),))
+    trajectory = SyntheticTrajectory(spec)
+    rng = np.random.default_rng(5)
+    t_end = trajectory.t0_ns + 6 * NS_PER_S
+    imu = synthesize_imu(trajectory, regular_stamps(trajectory.t0_ns, t_end, 200.0),
+                         ImuNoise.from_config(CFG), rng)
+    stamps = regular_stamps(trajectory.t0_ns, t_end, 20.0)
+    state = trajectory.at(stamps)
+    frames = [f.to_feature_frame() for f in synthesize_tracks(
+        room_landmarks(rng), stamps, state.R_WB, state.p_W, CameraModel.from_config(CFG),
+        CFG.T_BC, TrackParams(target_per_frame=100), rng)]
+    raw = [c for c in checks(imu, frames, images=True) if c.flow_px is not None]
+    derotated = [c for c in checks(imu, frames, images=True, in_flight=True)
+                 if c.reason != "not enough IMU data yet"]
+    assert sum(not c.at_rest for c in raw) > 0.3 * len(raw)  # the sway reads as motion
+    assert len(derotated) > 60
+    assert all(c.at_rest and c.by_images for c in derotated)
+    assert max(c.flow_px for c in derotated) < 0.7 * CFG["init.rest_max_flow_px"]
 
 
 @pytest.mark.parametrize("features, outliers", [(100, 0.0), (30, 0.1)])

@@ -121,8 +121,9 @@ PARAMETERS: tuple[ParamSpec, ...] = (
        "the gyro bias the detector accepts.", min=0.0),
     _p("init.rest_max_flow_px", 2.0, "When feature frames cover the rest window, rest also "
        "needs the tracks seen in its first and last quarter to have moved less than this "
-       "(median, each end a per-track median) [px of the ideal pinhole]: an IMU cannot tell "
-       "rest from a slow cruise. Keep it above the front-end's noise: 1 px of noise "
+       "(median, each end a per-track median; in flight after taking out the rotation the "
+       "gyro measured) [px of the ideal pinhole]: an IMU cannot tell rest from a slow "
+       "cruise. Keep it above the front-end's noise: 1 px of noise "
        "reads about 1.1 px at rest, up to 1.8 px with 30 tracks and 10 % outliers.", min=0.0),
     _p("init.gyro_bias_sigma", 2.0e-3, "Prior sigma of the gyro bias estimated at rest [rad/s].",
        min=1e-6),

@@ -456,14 +456,17 @@ class Estimator:
         """Rest over the keyframe interval: IMU window statistics at rest, the interval's own
         means equal to the window's (so the start of a motion ends rest at once, where a
         1 s window alone would lag), and the image features not moving, both over the
-        window (the test that starts the graph) and since the last keyframe. The IMU alone
+        window (the test that starts the graph, with the rotation the gyro measured taken
+        out) and since the last keyframe. The IMU alone
         never decides it here: a zero-velocity prior on a cruise ruins the estimate."""
         if not self.cfg["zupt.enabled"] or decision.parallax_px > self.cfg["zupt.max_flow_px"]:
             return False
         t, acc, gyro = self.imu.samples_since(t1_ns - self._rest_window_ns)
         keep = t <= t1_ns
         t, acc, gyro = t[keep], acc[keep], gyro[keep]
-        check = self.rest.check(t, acc, gyro)
+        # the gyro bias is estimated by now: the rotation it measured is no motion
+        check = self.rest.check(t, acc, gyro,
+                                gyro_bias=np.asarray(self._last.bias.gyroscope()))
         if not (check.at_rest and check.by_images):
             return False
         recent = t > t0_ns

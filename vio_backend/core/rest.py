@@ -10,6 +10,11 @@ Constant velocity is invisible to an IMU: a slow cruise with gentle turns passes
 test above. So when feature frames cover the window, rest also needs the images to agree:
 the tracks seen at both ends of the window have not moved (:func:`window_flow_px`).
 Without images the IMU's answer stands, and the check says it was the IMU alone.
+
+In flight the gyro bias is known, so the check can take the rotation the gyro measured
+out of the tracks first: a rig that rests while its rotors tilt it by a few tenths of a
+degree moves the tracks by a few pixels without moving at all, while a cruise's flow comes
+from its translation, which no rotation explains.
 """
 from __future__ import annotations
 
@@ -58,6 +63,7 @@ class RestDetector:
         self.gyro_max = cfg["init.gyro_mean_max"]
         self.max_flow_px = cfg["init.rest_max_flow_px"]
         self.focal = np.asarray(cfg["camera.intrinsics"][:2], dtype=float)
+        self.R_BC = cfg.T_BC[:3, :3]
         self._frames: deque[FeatureFrame] = deque()
 
     def add_frame(self, frame: FeatureFrame) -> None:
@@ -70,14 +76,19 @@ class RestDetector:
         """Forget the frames (a reset)."""
         self._frames.clear()
 
-    def check(self, t_ns: np.ndarray, acc: np.ndarray, gyro: np.ndarray) -> RestCheck:
+    def check(self, t_ns: np.ndarray, acc: np.ndarray, gyro: np.ndarray,
+              gyro_bias: np.ndarray | None = None) -> RestCheck:
         """Is the rig at rest over these samples (expected to span ``window_ns``), and do
-        the frames received over the same span agree?"""
+        the frames received over the same span agree? With ``gyro_bias`` (in flight, where
+        it is estimated) the frames' tracks are first rotated by the gyro's rotation to
+        the window's end, so only a translation counts as motion."""
         imu = self._check_imu(t_ns, acc, gyro)
         if not imu.at_rest:
             return imu
         end = int(t_ns[-1])
         frames = [f for f in self._frames if end - self.window_ns <= f.t_ns <= end]
+        if gyro_bias is not None:
+            frames = self._derotated(frames, t_ns, gyro - np.asarray(gyro_bias, dtype=float))
         flow = window_flow_px(frames, end - self.window_ns, end, self.focal)
         if flow is None:
             if frames and len(frames[-1]) >= MIN_FRAME_FEATURES:
@@ -89,6 +100,31 @@ class RestDetector:
                    else f"the features moved by {flow:.1f} px")
             return RestCheck(False, why, imu.mean_acc, imu.mean_gyro, flow_px=flow)
         return RestCheck(True, "at rest", imu.mean_acc, imu.mean_gyro, True, flow)
+
+    def _derotated(self, frames: list[FeatureFrame], t_ns: np.ndarray,
+                   rate: np.ndarray) -> list[FeatureFrame]:
+        """The frames with each track rotated into the camera at the last IMU sample, by
+        the bias-corrected gyro ``rate`` integrated from the frame's stamp."""
+        if not frames:
+            return frames
+        # R_B0_Bk at every sample, from the products of the rate over each interval
+        dt = np.diff(t_ns) * 1e-9
+        R = np.empty((len(t_ns), 3, 3))
+        R[0] = np.eye(3)
+        for k in range(1, len(t_ns)):
+            R[k] = R[k - 1] @ so3_exp(rate[k - 1] * dt[k - 1])
+        R_end = R[-1]
+        out = []
+        for f in frames:
+            k = min(int(np.searchsorted(t_ns, f.t_ns)), len(t_ns) - 1)
+            R_CeC = self.R_BC.T @ R_end.T @ R[k] @ self.R_BC
+            xy = np.asarray(f.xy, dtype=float).reshape(-1, 2)
+            bearings = np.column_stack([xy, np.ones(len(xy))]) @ R_CeC.T
+            ahead = bearings[:, 2] > 1e-6
+            keep = np.flatnonzero(ahead)
+            moved = bearings[keep, :2] / bearings[keep, 2:]
+            out.append(FeatureFrame(f.t_ns, np.asarray(f.ids)[keep], moved))
+        return out
 
     def _check_imu(self, t_ns: np.ndarray, acc: np.ndarray, gyro: np.ndarray) -> RestCheck:
         """The IMU's half of the test: window statistics that survive vibration."""
