@@ -9,6 +9,7 @@ thresholds below are pixels too.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Iterable
 
 import gtsam
 import numpy as np
@@ -16,6 +17,8 @@ from gtsam.symbol_shorthand import X
 
 from .config import Config
 from .tracks import Track
+from .triangulation import (STATUS_NAMES, VALID, Observations, Triangulated, triangulate,
+                            whitened_errors)
 
 
 def make_params(cfg: Config) -> gtsam.SmartProjectionParams:
@@ -45,15 +48,6 @@ class Reprojection:
     min_range_m: float = 0.0  # distance from the point to the nearest camera centre
 
 
-_STATUS = {
-    gtsam.TriangulationResult.Status.VALID: "valid",
-    gtsam.TriangulationResult.Status.DEGENERATE: "degenerate",
-    gtsam.TriangulationResult.Status.BEHIND_CAMERA: "behind camera",
-    gtsam.TriangulationResult.Status.OUTLIER: "outlier",
-    gtsam.TriangulationResult.Status.FAR_POINT: "far point",
-}
-
-
 class SmartFactorBuilder:
     """Builds the factor of a track and checks its observations against an estimate."""
 
@@ -66,6 +60,10 @@ class SmartFactorBuilder:
         self.T_BC = cfg.T_BC
         self.body_P_cam = gtsam.Pose3(self.T_BC)
         self.params = make_params(cfg)
+        # the same thresholds for the gates' own triangulation (triangulation.py)
+        self.rank_tolerance = cfg["tracks.rank_tolerance"]
+        self.max_distance_m = cfg["tracks.landmark_distance_threshold_m"]
+        self.max_error_px = cfg["tracks.dynamic_outlier_rejection_px"]
 
     def pixels(self, xy: np.ndarray) -> np.ndarray:
         """Normalized image coordinates (N, 2) -> pixels of the ideal (undistorted) pinhole."""
@@ -80,17 +78,36 @@ class SmartFactorBuilder:
 
     def reprojection(self, track: Track, values: gtsam.Values) -> Reprojection:
         """Triangulate the track at ``values`` and whiten each observation's residual."""
-        factor = self.build(track)
-        result = factor.point(values)
-        status = _STATUS.get(result.status, str(result.status))
-        if not result.valid():
+        found = self.reprojections([track], self.cameras(values, track.keyframes))
+        status = STATUS_NAMES[found.status[0]]
+        if found.status[0] != VALID:
             return Reprojection(status, None, np.zeros(0))
-        point = np.asarray(result.get())
-        R_WC, p_WC = self.camera_poses([values.atPose3(X(kf)) for kf in track.keyframes])
-        return Reprojection(status, point,
-                            self.whitened_errors(point, R_WC, p_WC, np.asarray(track.uv)),
-                            triangulation_angle_deg(point, p_WC),
-                            float(np.linalg.norm(p_WC - point, axis=1).min()))
+        return Reprojection(status, found.points_W[0], found.errors(0),
+                            float(found.parallax_deg[0]), float(found.min_range_m[0]))
+
+    def reprojections(self, tracks: list[Track],
+                      cameras: dict[int, tuple[np.ndarray, np.ndarray]]) -> Triangulated:
+        """Triangulate every track of ``tracks`` with the cameras of its keyframes
+        (``cameras``: keyframe -> camera rotation and position in the world), as the smart
+        factors would, and whiten each observation's residual at its track's point."""
+        lengths = [len(t) for t in tracks]
+        starts = np.concatenate([[0], np.cumsum(lengths)]).astype(int)
+        if starts[-1] == 0:
+            obs = Observations(np.zeros((0, 3, 3)), np.zeros((0, 3)), np.zeros((0, 2)), starts)
+        else:
+            kfs = [kf for t in tracks for kf in t.keyframes]
+            obs = Observations(np.array([cameras[kf][0] for kf in kfs]),
+                               np.array([cameras[kf][1] for kf in kfs]),
+                               np.array([uv for t in tracks for uv in t.uv]), starts)
+        return triangulate(obs, self.K_mat, self.sigma, self.rank_tolerance,
+                           self.max_distance_m, self.max_error_px)
+
+    def cameras(self, values: gtsam.Values,
+                keyframes: Iterable[int]) -> dict[int, tuple[np.ndarray, np.ndarray]]:
+        """Camera rotation and position in the world at each keyframe's pose in ``values``."""
+        kfs = sorted(set(keyframes))
+        R_WC, p_WC = self.camera_poses([values.atPose3(X(kf)) for kf in kfs])
+        return {kf: (R_WC[i], p_WC[i]) for i, kf in enumerate(kfs)}
 
     def camera_poses(self, poses_WB: list[gtsam.Pose3]) -> tuple[np.ndarray, np.ndarray]:
         """Stacked camera rotations (M, 3, 3) and positions (M, 3) in the world."""
@@ -105,13 +122,10 @@ class SmartFactorBuilder:
 
     def whitened_errors(self, point_W: np.ndarray, R_WC: np.ndarray, p_WC: np.ndarray,
                         uv: np.ndarray) -> np.ndarray:
-        """|h(x) − z| / σ of one point seen by M cameras; inf where it is behind one."""
-        p_C = np.einsum("mji,mj->mi", R_WC, point_W - p_WC)
-        depth = p_C[:, 2]
-        safe = np.where(depth > 1e-3, depth, 1.0)
-        predicted = (p_C[:, :2] / safe[:, None]) @ self.K_mat[:2, :2].T + self.K_mat[:2, 2]
-        errors = np.hypot(*(predicted - uv).T) / self.sigma
-        return np.where(depth > 1e-3, errors, np.inf)
+        """|h(x) − z| / σ of points (one, or one per camera) seen by M cameras; inf where
+        behind one."""
+        points = np.broadcast_to(np.asarray(point_W, dtype=float), np.shape(p_WC))
+        return whitened_errors(self.K_mat, self.sigma, R_WC, p_WC, points, np.asarray(uv))
 
 
 def triangulation_angle_deg(point_W: np.ndarray, centers_W: np.ndarray) -> float:

@@ -19,6 +19,7 @@ from gtsam.symbol_shorthand import X
 from .config import Config
 from .smart_factors import SmartFactorBuilder
 from .tracks import Track, TrackManager
+from .triangulation import VALID
 from .types import EstimatorStats, FeatureFrame
 
 # A new observation of a triangulated track is refused before the solve when it is this
@@ -91,14 +92,22 @@ class TrackFactors:
         leaving = self._leaving_keyframes(backend, t_ns)
         remove = list(self.remove_next)
         added: list[tuple[Track, int | None]] = []
-        for track in [t for t in ended if t.in_graph] + list(self.tracks.tracks.values()):
+        tracks = [t for t in ended if t.in_graph] + list(self.tracks.tracks.values())
+        candidates = []
+        for track in tracks:
+            if track.landmark is None and not track.in_graph:
+                if in_window is not None:
+                    track.keep_keyframes(in_window)
+                if not track.ended and len(track) >= self.cfg["tracks.min_observations"]:
+                    candidates.append(track)
+        joining = self._ready_to_join(backend, candidates, k, predicted)
+        for track in tracks:
             if track.landmark is not None:
                 if track.keyframes and track.keyframes[-1] == k and k not in track.obs_slots:
                     factors.add(self.smart.projection(track, -1, track.landmark))
                     added.append((track, k))
                     stamps[track.landmark] = t_ns * 1e-9
-                continue
-            if track.in_graph:
+            elif track.in_graph:
                 if leaving and track.point_W is not None and leaving & set(track.keyframes):
                     remove.append(track.slot)
                     added += self._to_landmark(track, factors, values, stamps, t_ns)
@@ -109,10 +118,7 @@ class TrackFactors:
                         added.append((track, None))
                     else:
                         track.in_graph, track.slot = False, None
-                continue
-            if in_window is not None:
-                track.keep_keyframes(in_window)
-            if not track.ended and self._ready_to_join(backend, track, k, predicted):
+            elif id(track) in joining:
                 factors.add(self.smart.build(track))
                 added.append((track, None))
         return remove, added
@@ -161,41 +167,54 @@ class TrackFactors:
                 track.restart()
                 self.stats.tracks_restarted += 1
 
-    def _ready_to_join(self, backend: Any, track: Track, k: int,
-                       predicted: gtsam.Pose3) -> bool:
-        """Enough observations, a valid triangulation with every observation inside the
-        gate (else the worst one is dropped), and enough parallax."""
-        if len(track) < self.cfg["tracks.min_observations"]:
-            return False
+    def _ready_to_join(self, backend: Any, candidates: list[Track], k: int,
+                       predicted: gtsam.Pose3) -> set[int]:
+        """The ids of the candidates (tracks with enough observations) that join: a valid
+        triangulation with every observation inside the gate (else the worst one is
+        dropped and the track waits), and enough parallax."""
+        if not candidates:
+            return set()
         estimate = backend.estimate
-        values = gtsam.Values()
-        for kf in track.keyframes:
-            values.insert(X(kf), predicted if kf == k else estimate.atPose3(X(kf)))
-        rep = self.smart.reprojection(track, values)
-        if rep.point_W is None:
-            return False
-        worst = int(np.argmax(rep.whitened))
-        if rep.whitened[worst] > self.cfg["tracks.outlier_gate_sigma"]:
-            track.remove_observation(track.keyframes[worst])
-            self.stats.outliers_rejected += 1
-            return False
-        # a point next to the cameras is a degenerate triangulation (tiny baseline with a
-        # wrong observation), whatever angle it subtends
-        return (rep.parallax_deg >= self.cfg["tracks.min_parallax_deg"]
-                and rep.min_range_m >= self.cfg["tracks.min_range_m"])
+        cameras = self.smart.cameras(estimate, {kf for t in candidates for kf in t.keyframes
+                                                if kf != k})
+        cameras.update(self.smart.cameras(_pose_values(k, predicted), [k]))
+        found = self.smart.reprojections(candidates, cameras)
+        gate = self.cfg["tracks.outlier_gate_sigma"]
+        joining = set()
+        for i, track in enumerate(candidates):
+            if found.status[i] != VALID:
+                continue
+            errors = found.errors(i)
+            worst = int(np.argmax(errors))
+            if errors[worst] > gate:
+                track.remove_observation(track.keyframes[worst])
+                self.stats.outliers_rejected += 1
+                continue
+            # a point next to the cameras is a degenerate triangulation (tiny baseline with
+            # a wrong observation), whatever angle it subtends
+            if (found.parallax_deg[i] >= self.cfg["tracks.min_parallax_deg"]
+                    and found.min_range_m[i] >= self.cfg["tracks.min_range_m"]):
+                joining.add(id(track))
+        return joining
 
     def gate_predicted(self, frame: FeatureFrame, uv: np.ndarray, selected: np.ndarray,
                        pose: gtsam.Pose3) -> None:
         """Refuse new observations that are far off their track's triangulated point."""
         gate = self.cfg["tracks.outlier_gate_sigma"] * PREDICTION_GATE_FACTOR
-        R_WC, p_WC = self.smart.camera_poses([pose])
+        rows, points = [], []
         for i in np.flatnonzero(selected):
             track = self.tracks.tracks.get(int(frame.ids[i]))
-            if track is None or track.point_W is None:
-                continue
-            if self.smart.whitened_errors(track.point_W, R_WC, p_WC, uv[i:i + 1])[0] > gate:
-                selected[i] = False
-                self.stats.outliers_rejected += 1
+            if track is not None and track.point_W is not None:
+                rows.append(i)
+                points.append(track.point_W)
+        if not rows:
+            return
+        R_WC, p_WC = self.smart.camera_poses([pose])
+        errors = self.smart.whitened_errors(np.array(points), np.repeat(R_WC, len(rows), 0),
+                                            np.repeat(p_WC, len(rows), 0), uv[rows])
+        refused = np.asarray(rows)[errors > gate]
+        selected[refused] = False
+        self.stats.outliers_rejected += len(refused)
 
     def gate_solved(self, backend: Any, tracks: list[Track]) -> None:
         """After the solve: drop each track's worst observation beyond the gate.
@@ -208,13 +227,18 @@ class TrackFactors:
         for track in tracks:
             if track.landmark is not None:
                 self._gate_landmark(track, estimate, gate)
+        smart = [t for t in tracks if t.landmark is None]
+        if not smart:
+            return
+        found = self.smart.reprojections(
+            smart, self.smart.cameras(estimate, {kf for t in smart for kf in t.keyframes}))
+        for i, track in enumerate(smart):
+            if found.status[i] != VALID:
                 continue
-            rep = self.smart.reprojection(track, estimate)
-            if rep.point_W is None:
-                continue
-            track.point_W = rep.point_W
-            worst = int(np.argmax(rep.whitened))
-            if rep.whitened[worst] > gate:
+            track.point_W = found.points_W[i]
+            errors = found.errors(i)
+            worst = int(np.argmax(errors))
+            if errors[worst] > gate:
                 track.remove_observation(track.keyframes[worst])
                 track.point_W = None
                 self.stats.outliers_rejected += 1
@@ -241,6 +265,12 @@ class TrackFactors:
             self.remove_next.append(track.obs_slots.pop(kf))
             track.remove_observation(kf)
             self.stats.outliers_rejected += 1
+
+
+def _pose_values(k: int, pose: gtsam.Pose3) -> gtsam.Values:
+    values = gtsam.Values()
+    values.insert(X(k), pose)
+    return values
 
 
 def _window_keyframes(backend: Any, k: int) -> set[int] | None:
