@@ -43,9 +43,12 @@ import numpy as np
 from .config import Config
 from .isam2_backend import solver_errors
 
-LAMBDA_INITIAL = 1e-5
+# Damping [information units]: a pose seen by a hundred tracks at 1 px has information
+# of order 1e7 per radian², so smaller values would repeat the Gauss-Newton step.
+LAMBDA_INITIAL = 1e2
 LAMBDA_FACTOR = 10.0
-LAMBDA_MAX = 1e5
+LAMBDA_MAX = 1e7
+STATE_CHARS = (ord("x"), ord("v"), ord("b"))
 # With fixed_lag.fej_states 'all', frozen linearization points follow the window's common
 # translation once it exceeds this [m].
 RECENTER_M = 1e-3
@@ -100,6 +103,9 @@ class FixedLagBackend:
         self._timestamps: dict[int, float] = {}
         self._next_slot = 0
         self._linear: gtsam.GaussianFactorGraph | None = None
+        self._tree: gtsam.GaussianBayesTree | None = None  # its elimination
+        self._step: gtsam.VectorValues | None = None  # and its solution
+        self._newest: list[int] = []  # the newest keyframe's keys: eliminated last
         self._history: deque[Marginalization] = deque(maxlen=cfg["fixed_lag.ablation_depth"])
         self.folded_slots: set[int] = set()  # factors folded into the prior by the last update
         self.prior_points: dict[int, gtsam.Values] = {}  # linearization point x0 of each prior
@@ -116,6 +122,10 @@ class FixedLagBackend:
             slots = [self._insert(factors.at(i)) for i in range(factors.size())]
             self._theta.insert(values)
             self._timestamps.update(timestamps)
+            if timestamps:
+                newest = max(timestamps.values())
+                self._newest = [key for key, t in timestamps.items()
+                                if t == newest and gtsam.Symbol(key).chr() in STATE_CHARS]
             if not self.fej:
                 self._relinearize_prior()
             self._optimize()
@@ -138,8 +148,17 @@ class FixedLagBackend:
 
     def joint_covariance(self, keys: list[int]) -> np.ndarray:
         """Joint marginal of ``keys`` from the last linear system of the solve (the newest
-        states' marginal is the same before and after marginalizing the oldest)."""
+        states' marginal is the same before and after marginalizing the oldest).
+
+        The solve eliminates the newest keyframe's states last, so they sit in the root
+        clique of its Bayes tree; a root's conditional is its frontals' marginal, so the
+        covariance of those is one small inverse: (RᵀR)⁻¹, the blocks of ``keys`` taken
+        from it. Other keys fall back to GTSAM's general marginals."""
         with solver_errors("marginal covariance failed: "):
+            root = (_root_covariance(self._tree, self._step, keys)
+                    if self._tree is not None else None)
+            if root is not None:
+                return root
             linear = self._linear if self._linear is not None else self._graph().linearize(
                 self._theta)
             marginals = gtsam.Marginals(linear, self._theta.zeroVectors())
@@ -197,24 +216,30 @@ class FixedLagBackend:
 
     def _optimize(self, iterations: int | None = None) -> None:
         """Gauss-Newton over the window, damped (Levenberg-Marquardt) only when a step
-        would increase the error. The last linear system is kept for the covariance."""
+        would increase the error by more than the convergence tolerance: near the
+        minimum a Gauss-Newton step can raise the error by rounding, and damping that
+        only costs solves. The last elimination is kept for the covariance."""
         graph = self._graph()
         error = graph.error(self._evaluation_point())
         for _ in range(iterations or self.max_iterations):
             linear = graph.linearize(self._theta)
             self._linear = linear
-            lam = 0.0
-            while True:
+            self._tree = linear.eliminateMultifrontal(gtsam.Ordering.ColamdConstrainedLastGaussianFactorGraph(
+                linear, [key for key in self._newest if self._theta.exists(key)]))
+            step = self._step = self._tree.optimize()
+            candidate = self._theta.retract(step)
+            new_error = graph.error(candidate)
+            tolerance = self.relative_tol * max(error, 1e-12)
+            lam = LAMBDA_INITIAL
+            while new_error > error + tolerance and lam <= LAMBDA_MAX:
                 step = _solve(linear, self._theta, lam, self._delta)
                 candidate = self._theta.retract(step)
                 new_error = graph.error(candidate)
-                if new_error <= error:
-                    break
-                lam = LAMBDA_INITIAL if lam == 0.0 else lam * LAMBDA_FACTOR
-                if lam > LAMBDA_MAX:
-                    return  # no step decreases the error: keep the current solution
+                lam *= LAMBDA_FACTOR
+            if new_error > error:
+                return  # no step decreases the error: keep the current solution
             self._accept(candidate, step)
-            converged = error - new_error <= self.relative_tol * max(error, 1e-12)
+            converged = error - new_error <= tolerance
             error = new_error
             if converged:
                 return
@@ -364,6 +389,34 @@ def _solve(linear: gtsam.GaussianFactorGraph, theta: gtsam.Values, lam: float,
             key, np.eye(dim), targets.get(key, np.zeros(dim)),
             gtsam.noiseModel.Isotropic.Sigma(dim, 1 / np.sqrt(lam))))
     return damped.optimize()
+
+
+def _root_covariance(tree: gtsam.GaussianBayesTree, step: gtsam.VectorValues,
+                     keys: list[int]) -> np.ndarray | None:
+    """The joint covariance of ``keys`` if they are all in one root clique of ``tree``
+    (None otherwise), in the order given; ``step``, a solution of it, gives the dims.
+
+    A root has no parents, so its conditional p(frontals) is their marginal with square
+    root information R (upper triangular). The trailing frontals' marginal only needs the
+    trailing block of R (R⁻¹ is upper triangular too, and its trailing block is that
+    block's inverse), so the solve puts the keys asked for last and this inverts a block
+    of their size, not the whole clique."""
+    for root in tree.roots():
+        conditional = root.conditional()
+        frontals = list(conditional.keys())
+        if not set(keys) <= set(frontals):
+            continue
+        dims = [step.at(key).shape[0] for key in frontals]
+        offsets = np.concatenate([[0], np.cumsum(dims)]).astype(int)
+        first = min(frontals.index(k) for k in keys)
+        trailing = conditional.R()[offsets[first]:, offsets[first]:]
+        inverse = np.linalg.inv(trailing)
+        cov = inverse @ inverse.T
+        index = np.concatenate([np.arange(offsets[frontals.index(k)] - offsets[first],
+                                          offsets[frontals.index(k) + 1] - offsets[first])
+                                for k in keys])
+        return cov[np.ix_(index, index)]
+    return None
 
 
 def _retract_some(values: gtsam.Values, delta: gtsam.VectorValues) -> gtsam.Values:
