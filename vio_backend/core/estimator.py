@@ -166,8 +166,7 @@ class Estimator:
         for the fixed-lag backend."""
         if self._backend is None:
             return 0
-        return sum(1 for key in self._backend.estimate.keys()
-                   if gtsam.Symbol(key).chr() == ord("x"))
+        return self._backend.num_states
 
     # ------------------------------------------------------------------ processing
     def _drain(self) -> list[KeyframeOutput]:

@@ -172,6 +172,11 @@ class FixedLagBackend:
         return len(self._factors)
 
     @property
+    def num_states(self) -> int:
+        """Keyframe poses in the window."""
+        return sum(1 for key in self._timestamps if gtsam.Symbol(key).chr() == ord("x"))
+
+    @property
     def window_keys(self) -> list[int]:
         return list(self._timestamps)
 

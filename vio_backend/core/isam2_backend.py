@@ -9,6 +9,7 @@ update.
 """
 from __future__ import annotations
 
+from collections import deque
 from contextlib import contextmanager
 from typing import Iterator
 
@@ -53,7 +54,13 @@ def isam2_params(cfg: Config) -> gtsam.ISAM2Params:
 
 
 class Isam2Backend:
-    """Holds the whole graph; ``timestamps`` are accepted for interface parity and unused."""
+    """Holds the whole graph; ``timestamps`` are accepted for interface parity and unused.
+
+    ``estimate`` holds the variables of the newest updates only: what the estimator reads
+    (the newest state, and the poses of the keyframes that live tracks saw, at most
+    ``tracks.max_observations`` back). Computing the whole estimate after every update
+    would cost time in proportion to the length of the run.
+    """
 
     name = "isam2"
 
@@ -61,6 +68,9 @@ class Isam2Backend:
         self._params = isam2_params(cfg)
         self.isam = gtsam.ISAM2(self._params)
         self._estimate = gtsam.Values()
+        # keys of the newest updates, oldest first; a margin past the longest track
+        self._recent: deque[list[int]] = deque(maxlen=2 * cfg["tracks.max_observations"] + 10)
+        self.num_states = 0  # pose keys in the graph
 
     def update(self, factors: gtsam.NonlinearFactorGraph, values: gtsam.Values,
                timestamps: dict[int, float], remove: list[int]) -> list[int]:
@@ -70,8 +80,14 @@ class Isam2Backend:
         update_params.removeFactorIndices = list(remove)
         with solver_errors():
             result = self.isam.update(factors, values, update_params)
-            self._estimate = self.isam.calculateEstimate()
+            new_keys = list(values.keys())
+            self._recent.append(new_keys)
+            self.num_states += sum(1 for key in new_keys if gtsam.Symbol(key).chr() == ord("x"))
+            self._estimate = self._recent_estimate()
         return list(result.getNewFactorsIndices())
+
+    def _recent_estimate(self) -> gtsam.Values:
+        return self.isam.calculateEstimate([key for keys in self._recent for key in keys])
 
     def refine(self, iterations: int) -> None:
         """More Gauss-Newton steps on the graph as it is: iSAM2 takes one per update,
@@ -79,7 +95,7 @@ class Isam2Backend:
         with solver_errors():
             for _ in range(iterations):
                 self.isam.update()
-            self._estimate = self.isam.calculateEstimate()
+            self._estimate = self._recent_estimate()
 
     @property
     def estimate(self) -> gtsam.Values:
