@@ -132,8 +132,13 @@ class Estimator:
         return self._drain()
 
     def add_features(self, frame: FeatureFrame) -> list[KeyframeOutput]:
-        """Queue one image's tracks; it is processed once the IMU covers its stamp."""
+        """Queue one image's tracks; it is processed once the IMU covers its stamp.
+
+        Only cam0's rows are used (the configuration calibrates one camera), one per track.
+        """
         self.stats.frames += 1
+        frame, refused = frame.of_camera(0)
+        self.stats.features_refused += refused
         if self._pending and frame.t_ns <= self._pending[-1].t_ns:
             return []  # stale or repeated image: its interval would be empty
         if self._last is not None and frame.t_ns <= self._last.t_ns:

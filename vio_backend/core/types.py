@@ -41,9 +41,31 @@ class FeatureFrame:
     def __post_init__(self) -> None:
         if self.camera_ids is None:
             object.__setattr__(self, "camera_ids", np.zeros(len(self.ids), dtype=np.int64))
+        if not len(self.ids) == len(self.xy) == len(self.camera_ids):
+            raise ValueError(f"a feature frame needs one row per feature: {len(self.ids)} ids, "
+                             f"{len(self.xy)} points, {len(self.camera_ids)} camera ids")
 
     def __len__(self) -> int:
         return len(self.ids)
+
+    def of_camera(self, camera: int = 0) -> tuple[FeatureFrame, int]:
+        """The rows a monocular estimator can use, and how many others there were.
+
+        Kept: rows of ``camera`` with finite coordinates, the first row of each track id.
+        A stereo front-end repeats a point's id for every camera that sees it, and a
+        faulty one may repeat an id within one camera; either would give a track two
+        observations of one keyframe, which the graph cannot hold.
+        """
+        xy = np.asarray(self.xy, dtype=float).reshape(len(self), 2)
+        ids = np.asarray(self.ids)
+        usable = np.flatnonzero((np.asarray(self.camera_ids) == camera)
+                                & np.all(np.isfinite(xy), axis=1))
+        _, first = np.unique(ids[usable], return_index=True)
+        keep = usable[np.sort(first)]
+        if len(keep) == len(self):
+            return self, 0
+        return (FeatureFrame(self.t_ns, ids[keep], xy[keep],
+                             np.asarray(self.camera_ids)[keep]), len(self) - len(keep))
 
 
 class TrackingState(str, Enum):
@@ -103,5 +125,8 @@ class EstimatorStats:
     tracks_restarted: int = 0
     tracks_to_landmarks: int = 0
     tracks_in_graph: int = 0
+    # rows of a feature frame the core left out: another camera's, a repeated id, a
+    # non-finite point (the input adapter drops these first, so from a host it stays 0)
+    features_refused: int = 0
     last_solve_ms: float = 0.0
     last_error: str = ""

@@ -25,6 +25,10 @@ NS_PER_S = 10**9
 VINS_MONO_ORDER = ("id", "u", "v", "velocity_x", "velocity_y")
 VINS_FUSION_ORDER = ("id", "camera_id", "u", "v", "velocity_x", "velocity_y")
 KNOWN_CHANNELS = frozenset(VINS_FUSION_ORDER)
+# Ids at or beyond these are unusable: integers stop being exact in a float64 at 2**53
+# (float32 channels can still hold integral values up to 3e38), and camera ids are small.
+MAX_TRACK_ID = 2**53
+MAX_CAMERA_ID = 2**31
 
 
 class MessageError(ValueError):
@@ -166,7 +170,7 @@ class ParsedFeatures:
     """A feature message read back: the frame the estimator uses, the optional extras
     (``uv`` measured distorted pixels, ``velocity`` normalized-coordinate velocity, None
     when the message has no such channels) and how many features were dropped because
-    they were unusable (non-finite values, negative or fractional ids, duplicates)."""
+    they were unusable (non-finite values, negative, fractional or huge ids, duplicates)."""
 
     frame: FeatureFrame
     uv: np.ndarray | None
@@ -252,7 +256,8 @@ def features_from_msg(msg: Any, n_cams: int = 1) -> ParsedFeatures:
         if extra is not None:
             finite &= np.all(np.isfinite(extra), axis=1)
     with np.errstate(invalid="ignore"):
-        integral = (ids >= 0) & (ids == np.floor(ids)) & (cams >= 0) & (cams == np.floor(cams))
+        integral = ((ids >= 0) & (ids < MAX_TRACK_ID) & (ids == np.floor(ids))
+                    & (cams >= 0) & (cams < MAX_CAMERA_ID) & (cams == np.floor(cams)))
     usable = finite & integral
     keep = np.flatnonzero(usable)
     if not named and len(columns) == 5:
