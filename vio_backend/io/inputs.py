@@ -5,6 +5,16 @@ It converts them (``messages``), counts and reports what it had to drop, and not
 going backwards (a looped bag, a restarted ``ros2 bag play``), which resets the estimator.
 Warnings are rate-limited per kind so a broken publisher cannot flood the log.
 
+The estimator calibrates one camera, so rows of other cameras (a VINS-Fusion front-end in
+stereo mode repeats every matched point with ``camera_id`` 1) are dropped here, counted
+and warned about once.
+
+No single message may end the host: an exception the estimator raises while taking a
+message, instead of turning it into one of its own recoveries, is a defect, but one
+that must cost a restart, not the process. The adapter logs it once per kind (type and
+place), counts it, resets the estimator as ``~/reset`` would, and goes on. Hosts notice
+the reset through ``counters.estimator_exceptions``.
+
 Raw-pixel tracks (``features.raw_pixels``): a front-end that publishes distorted pixels
 instead of normalized points gets them undistorted here, with the intrinsics of the newest
 ``camera_info`` message (``features.use_camera_info``) or, until one arrives, those of the
@@ -13,20 +23,23 @@ the message has no such channels.
 """
 from __future__ import annotations
 
+import traceback
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any, Callable
 
 import numpy as np
 
 from ..core.camera import CameraModel
 from ..core.estimator import Estimator, KeyframeOutput
-from ..core.types import FeatureFrame
+from ..core.types import FeatureFrame, ImuSample
 from .messages import (MessageError, ParsedFeatures, camera_from_info, features_from_msg,
                        imu_from_msg)
 
 # An IMU stamp this far behind the newest one is a jump back in time, not a late sample.
 TIME_JUMP_BACK_NS = 500_000_000
 WARN_EVERY_NS = 5_000_000_000  # at most one warning per kind per 5 s of data time
+CAMERA = 0  # the one camera the configuration describes (camera.*)
 
 
 @dataclass
@@ -39,6 +52,8 @@ class InputCounters:
     time_jumps: int = 0
     camera_info_messages: int = 0
     malformed_camera_info: int = 0
+    features_other_camera: int = 0  # rows of cameras other than cam0, dropped
+    estimator_exceptions: int = 0  # each followed by an estimator reset
 
 
 @dataclass
@@ -60,6 +75,7 @@ class InputAdapter:
     counters: InputCounters = field(default_factory=InputCounters)
     _last_imu_ns: int | None = None
     _last_warned: dict = field(default_factory=dict)
+    _exception_kinds: set = field(default_factory=set)
 
     def __post_init__(self) -> None:
         cfg = self.estimator.cfg
@@ -95,7 +111,7 @@ class InputAdapter:
             self.estimator.reset(f"time jumped back by {jump:.2f} s")
             self._last_imu_ns = None
         refused_before = self._imu_refusals()
-        outputs = self.estimator.add_imu(sample)
+        outputs = self._guarded(self.estimator.add_imu, sample, sample.t_ns)
         if self._imu_refusals() > refused_before:
             self.counters.imu_refused += 1
             self._warn("imu", sample.t_ns, "IMU sample refused (non-finite, beyond range, "
@@ -125,7 +141,42 @@ class InputAdapter:
             self._warn("feature values", parsed.frame.t_ns,
                        f"{parsed.dropped} unusable features dropped (non-finite or bad id); "
                        f"{self.counters.dropped_features} so far")
-        return self.estimator.add_features(parsed.frame)
+        frame = self._camera_rows(parsed.frame)
+        return self._guarded(self.estimator.add_features, frame, frame.t_ns)
+
+    def _camera_rows(self, frame: FeatureFrame) -> FeatureFrame:
+        """The frame without the rows of other cameras (counted, warned about once)."""
+        other = frame.camera_ids != CAMERA
+        if not np.any(other):
+            return frame
+        if not self.counters.features_other_camera:
+            cameras = sorted({int(c) for c in frame.camera_ids[other]})
+            self.warn(f"features of camera_id {', '.join(map(str, cameras))} dropped: only "
+                      f"cam0 is calibrated and used (counted as features_other_camera; "
+                      "this warning is not repeated)")
+        self.counters.features_other_camera += int(np.count_nonzero(other))
+        keep = ~other
+        return FeatureFrame(frame.t_ns, frame.ids[keep], frame.xy[keep], frame.camera_ids[keep])
+
+    def _guarded(self, call: Callable[[Any], list[KeyframeOutput]],
+                 item: FeatureFrame | ImuSample, t_ns: int) -> list[KeyframeOutput]:
+        """``call(item)``, or after an exception the estimator did not recover from: a log
+        line once per kind, the count, and an estimator reset (its outputs are lost)."""
+        try:
+            return call(item)
+        except Exception as exc:  # noqa: BLE001 - the last resort, by design
+            self.counters.estimator_exceptions += 1
+            where = _where(exc)
+            first_line = (str(exc).strip().splitlines() or [""])[0]
+            kind = (type(exc).__name__, where)
+            if kind not in self._exception_kinds:
+                self._exception_kinds.add(kind)
+                self.warn(f"the estimator raised {type(exc).__name__} at {where} on the "
+                          f"message stamped {t_ns * 1e-9:.3f} s: {first_line}; resetting "
+                          f"the estimator ({self.counters.estimator_exceptions} so far; "
+                          "further ones of this kind are counted, not logged)")
+            self.estimator.reset(f"internal error: {type(exc).__name__}: {first_line}")
+            return []
 
     def on_camera_info(self, msg: Any) -> None:
         """Take the intrinsics of a sensor_msgs/CameraInfo for raw-pixel undistortion."""
@@ -156,3 +207,12 @@ class InputAdapter:
         return ParsedFeatures(undistorted, np.asarray(pixels)[keep],
                               None if parsed.velocity is None else parsed.velocity[keep],
                               parsed.dropped + len(frame) - len(keep))
+
+
+def _where(exc: BaseException) -> str:
+    """``file.py:line in function`` of the innermost Python frame the exception left."""
+    frames = traceback.extract_tb(exc.__traceback__)
+    if not frames:
+        return "unknown place"
+    last = frames[-1]
+    return f"{Path(last.filename).name}:{last.lineno} in {last.name}"
