@@ -115,7 +115,8 @@ def _num(value: Any, fmt: str, unit: str = "") -> str:
 
 
 def format_summary(metrics: Mapping[str, Any]) -> str:
-    """A few lines for the end of a replay: accuracy, keyframes, speed, update latency.
+    """A few lines for the end of a replay: accuracy, keyframes, speed, update latency,
+    and what the input adapter had to drop or recover from.
 
     Works on the dictionary from build_metrics or on a metrics.json read back.
     """
@@ -145,5 +146,12 @@ def format_summary(metrics: Mapping[str, Any]) -> str:
     lines.append(
         f"keyframe update p50 {_num(kf.get('p50'), '.1f', ' ms')}, "
         f"p99 {_num(kf.get('p99'), '.1f', ' ms')}, max {_num(kf.get('max'), '.1f', ' ms')}")
+    inputs = (metrics.get("final_state") or {}).get("inputs")
+    if inputs:
+        lines.append(
+            f"inputs: {inputs.get('estimator_exceptions', 0)} estimator exceptions (each "
+            f"reset the estimator), {inputs.get('malformed_feature_messages', 0)} malformed "
+            f"feature messages, {inputs.get('features_other_camera', 0)} features of "
+            "other cameras dropped")
     lines.extend(f"note: {n}" for n in metrics.get("notes", []))
     return "\n".join(lines)

@@ -160,11 +160,14 @@ class NodeLogic:
         t_ns = stamp_to_ns(msg.header.stamp)
         self._last_imu_wall = self._wall_clock()
         jumps = self.adapter.counters.time_jumps
+        failures = self.adapter.counters.estimator_exceptions
         outputs = self.adapter.on_imu(msg)
         pubs = Publications()
         if self.adapter.counters.time_jumps != jumps:
             self.warn("the published path is cleared (time jumped back)")
             pubs.path = self._forget(t_ns)
+        elif self.adapter.counters.estimator_exceptions != failures:
+            pubs.path = self._forget_after_failure(max(self._last_data_ns, t_ns))
         self.gaps.observe(t_ns)
         self._last_data_ns = max(self._last_data_ns, t_ns)
         self._add_keyframes(outputs, pubs)
@@ -179,9 +182,13 @@ class NodeLogic:
 
     def on_features(self, msg: Any) -> Publications:
         """One sensor_msgs/PointCloud of tracks: may complete keyframes."""
+        failures = self.adapter.counters.estimator_exceptions
         outputs = self.adapter.on_features(msg)
-        self._last_data_ns = max(self._last_data_ns, stamp_to_ns(msg.header.stamp))
+        t_ns = stamp_to_ns(msg.header.stamp)
         pubs = Publications()
+        if self.adapter.counters.estimator_exceptions != failures:
+            pubs.path = self._forget_after_failure(max(self._last_data_ns, t_ns))
+        self._last_data_ns = max(self._last_data_ns, t_ns)
         self._add_keyframes(outputs, pubs)
         return pubs
 
@@ -192,6 +199,12 @@ class NodeLogic:
         """Forget everything and wait for rest again (the ``~/reset`` service)."""
         self.estimator.reset(reason)
         return Publications(path=self._forget(self._last_data_ns))
+
+    def _forget_after_failure(self, t_ns: int) -> Any:
+        """The estimator was reset after an exception (the adapter logged it): the path
+        it published is void too."""
+        self.warn("the published path is cleared (estimator reset after an internal error)")
+        return self._forget(t_ns)
 
     def _forget(self, t_ns: int) -> Any:
         """After a reset or a jump back in time: restart the bookkeeping; returns the
@@ -298,6 +311,8 @@ class NodeLogic:
             ("imu_late_accepted", imu.late_accepted),
             ("feature_messages_malformed", inputs.malformed_feature_messages),
             ("features_dropped", inputs.dropped_features),
+            ("features_other_camera", inputs.features_other_camera),
+            ("estimator_exceptions", inputs.estimator_exceptions),
             ("time_jumps", inputs.time_jumps),
             ("middleware_messages_lost", self.middleware.messages_lost),
             ("incompatible_qos_events", self.middleware.incompatible_qos),
