@@ -43,6 +43,7 @@ reports even while no data arrives); serves ``~/reset`` (std_srvs/Trigger).
 """
 from __future__ import annotations
 
+import time
 from typing import Any, Callable
 
 import rclpy
@@ -66,6 +67,7 @@ from ..core.config import NODE_NAME, Config, ConfigError
 from .logic import NodeLogic, Publications
 from .parameters import Declaration, config_from_parameters, declarations, unknown_parameters
 from .rclpy_types import RclpyTypes
+from .shutdown import terminate_as_interrupt
 
 EXIT_BAD_CONFIGURATION = 2
 DIAGNOSTICS_PERIOD_S = 1.0
@@ -191,27 +193,34 @@ class VioNode(Node):
             self.path_pub.publish(pubs.path)
 
     def _publish_diagnostics(self) -> None:
-        self.diagnostics_pub.publish(self.logic.diagnostics())
+        # before any data the node clock stamps the report; under simulated time that
+        # clock reads zero until /clock arrives, and a zero stamp says nothing: wall time
+        now_ns = self.get_clock().now().nanoseconds or time.time_ns()
+        self.diagnostics_pub.publish(self.logic.diagnostics(now_ns))
 
 
 def main(args: list[str] | None = None) -> int:
-    """Exit code 0 after Ctrl-C or shutdown, 2 when the configuration is refused."""
+    """Exit code 0 after Ctrl-C, SIGTERM or shutdown (also during start-up), 2 when the
+    configuration is refused."""
+    terminate_as_interrupt()  # before rclpy.init, so that rclpy's handler chains to it
     rclpy.init(args=args)
+    node: VioNode | None = None
+    executor: SingleThreadedExecutor | None = None
     try:
         node = VioNode()
-    except ConfigError as exc:
-        get_logger(NODE_NAME).fatal(f"refusing to start: {exc}")
-        rclpy.try_shutdown()
-        return EXIT_BAD_CONFIGURATION
-    executor = SingleThreadedExecutor()
-    executor.add_node(node)
-    try:
+        executor = SingleThreadedExecutor()
+        executor.add_node(node)
         executor.spin()
+    except ConfigError as exc:  # the node destroyed itself
+        get_logger(NODE_NAME).fatal(f"refusing to start: {exc}")
+        return EXIT_BAD_CONFIGURATION
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
-        executor.shutdown()
-        node.destroy_node()
+        if executor is not None:
+            executor.shutdown()
+        if node is not None:
+            node.destroy_node()
         rclpy.try_shutdown()
     return 0
 
