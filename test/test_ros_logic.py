@@ -189,6 +189,20 @@ def test_no_data_yet_is_a_warning_that_says_why():
     assert report.level == 1 and "no IMU data yet" in report.message
 
 
+def test_diagnostics_are_stamped_with_the_clock_then_with_the_newest_data(messages):
+    logic, _, _ = fresh()
+    clock_ns = 1_700_000_000_123_456_789
+    before = serializable(logic.diagnostics(clock_ns))
+    assert m.stamp_to_ns(before.header.stamp) == clock_ns  # was zero before any data
+    fed = messages[:50]
+    for topic, msg in fed:
+        logic.on_imu(msg) if topic == "/imu0" else logic.on_features(msg)
+    newest = max(m.stamp_to_ns(msg.header.stamp) for _, msg in fed)
+    after = serializable(logic.diagnostics(clock_ns))
+    assert m.stamp_to_ns(after.header.stamp) == newest > 0
+    assert m.stamp_to_ns(serializable(logic.diagnostics()).header.stamp) == newest
+
+
 def test_missing_imu_samples_are_counted_and_raise_a_warning(messages):
     logic, _, _ = fresh()
     imu = [msg for topic, msg in messages if topic == "/imu0"][:600]

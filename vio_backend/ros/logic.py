@@ -11,7 +11,7 @@ and what diagnostics say, is all tested here without ROS.
 Stamps: every output carries the stamp of the data it comes from (a keyframe's image
 stamp, the newest IMU sample's stamp), never the time of publication, so outputs line up
 with their inputs in a recording and under simulated time alike. Diagnostics carry the
-newest data stamp too.
+newest data stamp too, and the node's clock before any data has come.
 """
 from __future__ import annotations
 
@@ -322,6 +322,9 @@ class NodeLogic:
         return DiagnosticReport(level, DIAGNOSTIC_NAME, message, "",
                                 [(k, str(v)) for k, v in values])
 
-    def diagnostics(self) -> Any:
-        """diagnostic_msgs/DiagnosticArray with :meth:`report`, at the newest data stamp."""
-        return diagnostic_array_msg(self.types, self._last_data_ns, [self.report()])
+    def diagnostics(self, clock_ns: int = 0) -> Any:
+        """diagnostic_msgs/DiagnosticArray with :meth:`report`, at the newest data stamp;
+        before any data, when there is none, at ``clock_ns`` (the node's clock): reports
+        come at 1 Hz of wall time from the start, so the first ones precede the data."""
+        return diagnostic_array_msg(self.types, self._last_data_ns or clock_ns,
+                                    [self.report()])
