@@ -8,7 +8,9 @@
 Arguments: ``config`` (parameter file; default: the installed share/vio_backend/config/
 euroc.yaml), ``use_sim_time``, ``namespace``, ``backend`` (overrides the file's; empty keeps
 it), ``bag`` (a rosbag2 directory: starts vio_bag_player, which publishes /clock, and runs
-the node with use_sim_time true) and ``rate`` (playback speed).
+the node with use_sim_time true), ``rate`` (playback speed) and ``exit_on_bag_end``
+(with ``bag``: when the player exits, at the end of the bag or on an error, the whole
+launch shuts down, the node with it; default true, false keeps the node running).
 
 The parameter file is read here and handed to the node as parameters of the node itself,
 so its ``vio_backend: ros__parameters:`` block applies in any namespace (a file keyed by
@@ -18,7 +20,10 @@ import os
 
 from ament_index_python.packages import get_package_share_directory
 from launch import LaunchDescription
-from launch.actions import DeclareLaunchArgument, OpaqueFunction
+from launch.actions import (DeclareLaunchArgument, EmitEvent, OpaqueFunction,
+                            RegisterEventHandler)
+from launch.event_handlers import OnProcessExit
+from launch.events import Shutdown
 from launch.substitutions import LaunchConfiguration
 from launch_ros.actions import Node
 
@@ -43,10 +48,15 @@ def _setup(context, *args, **kwargs):
                     namespace=namespace, parameters=[parameters], output="screen",
                     emulate_tty=True)]
     if bag:
-        actions.append(Node(package="vio_backend", executable="vio_bag_player",
-                            name="vio_bag_player", namespace=namespace,
-                            parameters=[{"bag": os.path.abspath(bag), "rate": rate}],
-                            output="screen", emulate_tty=True))
+        player = Node(package="vio_backend", executable="vio_bag_player",
+                      name="vio_bag_player", namespace=namespace,
+                      parameters=[{"bag": os.path.abspath(bag), "rate": rate}],
+                      output="screen", emulate_tty=True)
+        actions.append(player)
+        if LaunchConfiguration("exit_on_bag_end").perform(context).lower() in TRUE:
+            actions.append(RegisterEventHandler(OnProcessExit(
+                target_action=player,
+                on_exit=[EmitEvent(event=Shutdown(reason="the bag player exited"))])))
     return actions
 
 
@@ -66,5 +76,8 @@ def generate_launch_description():
                               description="rosbag2 directory to play with vio_bag_player"),
         DeclareLaunchArgument("rate", default_value="1.0",
                               description="Bag playback speed (1.0 = real time)"),
+        DeclareLaunchArgument("exit_on_bag_end", default_value="true",
+                              description="With bag: shut the launch (and the node) down "
+                                          "when the player exits"),
         OpaqueFunction(function=_setup),
     ])

@@ -62,8 +62,10 @@ def generate_test_description():
         SetEnvironmentVariable("ROS_DOMAIN_ID", str(DOMAIN_ID)),
         IncludeLaunchDescription(
             PythonLaunchDescriptionSource(launch_file),
-            launch_arguments={"bag": str(BAG), "rate": str(RATE),
-                              "use_sim_time": "true"}.items()),
+            # the test waits for the node to go quiet after the player has finished, and
+            # launch_testing fails a launch that ends before its tests do
+            launch_arguments={"bag": str(BAG), "rate": str(RATE), "use_sim_time": "true",
+                              "exit_on_bag_end": "false"}.items()),
         launch_testing.actions.ReadyToTest(),
     ])
 

@@ -4,8 +4,13 @@ from __future__ import annotations
 
 import ast
 import importlib.util
+import sys
+import types
 import xml.etree.ElementTree as ET
 from pathlib import Path
+from typing import Any
+
+import pytest
 
 REPO = Path(__file__).resolve().parents[1]
 PACKAGE = REPO / "vio_backend"
@@ -58,7 +63,8 @@ def test_launch_file_arguments():
     declared = {node.args[0].value for node in ast.walk(tree)
                 if isinstance(node, ast.Call) and getattr(node.func, "id", "") ==
                 "DeclareLaunchArgument"}
-    assert {"config", "use_sim_time", "namespace", "backend", "bag", "rate"} <= declared
+    assert {"config", "use_sim_time", "namespace", "backend", "bag", "rate",
+            "exit_on_bag_end"} <= declared
     assert "get_package_share_directory" in path.read_text()
     assert "generate_launch_description" in {n.name for n in tree.body
                                              if isinstance(n, ast.FunctionDef)}
@@ -83,3 +89,77 @@ def test_launch_files_and_configs_are_installed():
     setup = (REPO / "setup.py").read_text()
     assert 'glob("launch/*.launch.py")' in setup and 'glob("config/*.yaml")' in setup
     assert (REPO / "resource" / "vio_backend").exists()
+
+
+class Recorded:
+    """A stand-in for a launch action or event: its class name and arguments."""
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        self.args, self.kwargs = args, kwargs
+
+
+def stand_in_launch_modules(arguments: dict[str, str]) -> dict[str, types.ModuleType]:
+    """The modules the launch file imports, with recording classes; a LaunchConfiguration
+    performs to ``arguments[name]``."""
+    def module(name: str, **attrs: Any) -> types.ModuleType:
+        mod = types.ModuleType(name)
+        mod.__dict__.update(attrs)
+        return mod
+
+    def recorder(name: str) -> type:
+        return type(name, (Recorded,), {})
+
+    class LaunchConfiguration:
+        def __init__(self, name: str) -> None:
+            self.name = name
+
+        def perform(self, context: Any) -> str:
+            return arguments[self.name]
+
+    names = ("DeclareLaunchArgument", "EmitEvent", "OpaqueFunction", "RegisterEventHandler")
+    return {
+        "ament_index_python": module("ament_index_python"),
+        "ament_index_python.packages": module(
+            "ament_index_python.packages", get_package_share_directory=lambda _: "/share"),
+        "launch": module("launch", LaunchDescription=recorder("LaunchDescription")),
+        "launch.actions": module("launch.actions", **{n: recorder(n) for n in names}),
+        "launch.event_handlers": module("launch.event_handlers",
+                                        OnProcessExit=recorder("OnProcessExit")),
+        "launch.events": module("launch.events", Shutdown=recorder("Shutdown")),
+        "launch.substitutions": module("launch.substitutions",
+                                       LaunchConfiguration=LaunchConfiguration),
+        "launch_ros": module("launch_ros"),
+        "launch_ros.actions": module("launch_ros.actions", Node=recorder("Node")),
+    }
+
+
+def launch_actions(monkeypatch: pytest.MonkeyPatch, **given: str) -> list[Any]:
+    """What the launch file's setup returns for the given arguments (others default)."""
+    arguments = {"config": str(REPO / "config" / "euroc.yaml"), "namespace": "",
+                 "backend": "", "bag": "", "rate": "1.0", "use_sim_time": "false",
+                 "exit_on_bag_end": "true", **given}
+    for name, mod in stand_in_launch_modules(arguments).items():
+        monkeypatch.setitem(sys.modules, name, mod)
+    spec = importlib.util.spec_from_file_location(
+        "vio_backend_launch", REPO / "launch" / "vio_backend.launch.py")
+    launch_file = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(launch_file)
+    return launch_file._setup(context=None)
+
+
+def test_with_a_bag_the_launch_ends_when_the_player_exits(monkeypatch):
+    actions = launch_actions(monkeypatch, bag="some_bag")
+    node, player, handler = actions
+    assert player.kwargs["executable"] == "vio_bag_player"
+    assert node.kwargs["parameters"][0]["use_sim_time"] is True
+    (on_exit,) = handler.args
+    assert type(on_exit).__name__ == "OnProcessExit"
+    assert on_exit.kwargs["target_action"] is player
+    (emit,) = on_exit.kwargs["on_exit"]
+    assert type(emit.kwargs["event"]).__name__ == "Shutdown"
+
+
+@pytest.mark.parametrize("given", [{"bag": "some_bag", "exit_on_bag_end": "false"}, {}])
+def test_without_a_bag_or_when_asked_the_launch_goes_on(monkeypatch, given):
+    actions = launch_actions(monkeypatch, **given)
+    assert [type(a).__name__ for a in actions] == ["Node"] * (2 if given else 1)
