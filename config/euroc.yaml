@@ -115,6 +115,8 @@ vio_backend:
     node:
       max_solve_s: 2.0
       queue_margin: 2.0
+      max_input_lag_s: 0.5
+      min_features_under_load: 40
       path_max_poses: 10000
     frames:
       imu: imu0

@@ -218,6 +218,12 @@ PARAMETERS: tuple[ParamSpec, ...] = (
        min=0.01, max=60.0),
     _p("node.queue_margin", 2.0, "Safety factor on the input queue depth: depth = imu.rate_hz * "
        "node.max_solve_s * node.queue_margin.", min=1.0, max=100.0),
+    _p("node.max_input_lag_s", 0.5, "When the node processes its inputs this much later than "
+       "they arrive (beyond the least delay seen lately), it sheds load: fewer tracks and solver "
+       "iterations, then fewer keyframes, level by level; it returns to full effort once it "
+       "has caught up [s].", min=0.01, max=60.0),
+    _p("node.min_features_under_load", 40, "The fewest tracks per keyframe the node sheds "
+       "down to when it lags behind its inputs.", min=5, max=10000),
     _p("node.path_max_poses", 10000, "Keyframes kept in the published path (oldest dropped "
        "first); 0 keeps all.", min=0, max=10_000_000, read_only=False),
     _p("frames.imu", "imu0", "IMU frame name. base_link is the IMU (body) frame; an identity "

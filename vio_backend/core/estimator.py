@@ -26,6 +26,7 @@ import numpy as np
 from gtsam.symbol_shorthand import B, V, X
 
 from .config import Config
+from .effort import Effort, effort_levels
 from .isam2_backend import Isam2Backend, SolverError
 from .keyframes import KeyframeDecision, KeyframePolicy
 from .imu_buffer import ImuBuffer
@@ -110,6 +111,8 @@ class Estimator:
         self.propagator = ImuPropagator(self.pim_params)
         self.stats = EstimatorStats()
         self.vision = TrackFactors(cfg, self.stats)
+        self.efforts = effort_levels(cfg)
+        self.effort: Effort = self.efforts[0]
         self.state = TrackingState.WAITING_FOR_REST
         self.reason = "no IMU data yet"
         self._pending: deque[FeatureFrame] = deque()
@@ -160,6 +163,19 @@ class Estimator:
         self._last_vision_ns = None
         self.state = TrackingState.WAITING_FOR_REST
         self.reason = reason
+
+    def set_effort(self, level: int) -> Effort:
+        """Work per keyframe at ``level`` of ``effort_levels`` (0: as configured), from the
+        next keyframe on; a host that falls behind its inputs lowers it (see effort.py)."""
+        self.effort = self.efforts[max(0, min(level, len(self.efforts) - 1))]
+        self._apply_effort()
+        return self.effort
+
+    def _apply_effort(self) -> None:
+        self.vision.max_features = self.effort.max_features
+        self.policy.min_interval_ns = int(self.effort.min_keyframe_interval_s * 1e9)
+        if self._backend is not None and hasattr(self._backend, "max_iterations"):
+            self._backend.max_iterations = self.effort.max_iterations
 
     @property
     def latest(self) -> _Last | None:
@@ -227,6 +243,7 @@ class Estimator:
         bias_sigmas = np.r_[np.full(3, cfg["init.acc_bias_sigma"]),
                             np.full(3, cfg["init.gyro_bias_sigma"])]
         self._backend = self._backend_factory(cfg)
+        self._apply_effort()
         self._next_index = 0
         state = _Last(frame.t_ns, pose, np.zeros(3), bias, pose_cov, vel_cov)
         output = self._start_graph(state, bias_sigmas, frame, start, "initialized at rest")
@@ -521,6 +538,7 @@ class Estimator:
         self._recovered_at = self._next_index
         try:
             self._backend = self._backend_factory(self.cfg)
+            self._apply_effort()
             output = self._start_graph(state, bias_sigmas, frame, start, reason)
         except SolverError as exc:
             # keep the propagated state, but the solved marginal: the next try inflates

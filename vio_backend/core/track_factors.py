@@ -36,6 +36,7 @@ class TrackFactors:
         self.tracks = TrackManager(cfg["tracks.max_observations"])
         self.smart = SmartFactorBuilder(cfg)
         self.remove_next: list[int] = []  # factors the gates took out, removed next update
+        self.max_features = cfg["tracks.max_features"]  # lowered by a host that lags
 
     def clear(self) -> None:
         """Forget every track (a new graph: their keyframes are gone)."""
@@ -47,7 +48,7 @@ class TrackFactors:
         """Add keyframe ``k``'s observations of the selected tracks, first refusing those
         far off their triangulated point when ``pose`` (the prediction) is given; returns
         the tracks that ended."""
-        selected = self.tracks.select(frame, self.cfg["tracks.max_features"])
+        selected = self.tracks.select(frame, self.max_features)
         uv = self.smart.pixels(frame.xy)
         if pose is not None:
             self.gate_predicted(frame, uv, selected, pose)

@@ -31,6 +31,7 @@ from ..io.inputs import InputAdapter
 from ..io.messages import (DIAGNOSTIC_ERROR, DIAGNOSTIC_OK, DIAGNOSTIC_WARN, DiagnosticReport,
                            MessageTypes, diagnostic_array_msg, odometry_msg, path_msg,
                            pose_stamped_msg, stamp_to_ns, tf_static_msg)
+from .load import LoadShedder
 from .parameters import queue_depth, runtime_changes
 
 # A stamp gap longer than this many IMU periods means samples went missing.
@@ -129,6 +130,8 @@ class NodeLogic:
         self._last_imu_wall: float | None = None
         self._missing_at_last_report = 0
         self._last_output: KeyframeOutput | None = None
+        self.load = LoadShedder(int(cfg["node.max_input_lag_s"] * 1e9),
+                                len(self.estimator.efforts) - 1)
 
     # ------------------------------------------------------------------ settings
     @staticmethod
@@ -155,9 +158,11 @@ class NodeLogic:
         return None
 
     # ------------------------------------------------------------------ inputs
-    def on_imu(self, msg: Any) -> Publications:
-        """One sensor_msgs/Imu: may complete keyframes; always advances the IMU odometry."""
+    def on_imu(self, msg: Any, now_ns: int | None = None) -> Publications:
+        """One sensor_msgs/Imu: may complete keyframes; always advances the IMU odometry.
+        ``now_ns``: the node's clock as the message is handled (for the lag, see load.py)."""
         t_ns = stamp_to_ns(msg.header.stamp)
+        self._observe_lag(now_ns, t_ns)
         self._last_imu_wall = self._wall_clock()
         jumps = self.adapter.counters.time_jumps
         failures = self.adapter.counters.estimator_exceptions
@@ -180,17 +185,34 @@ class NodeLogic:
                 pubs.tf = self.transform(est)
         return pubs
 
-    def on_features(self, msg: Any) -> Publications:
+    def on_features(self, msg: Any, now_ns: int | None = None) -> Publications:
         """One sensor_msgs/PointCloud of tracks: may complete keyframes."""
+        t_ns = stamp_to_ns(msg.header.stamp)
+        self._observe_lag(now_ns, t_ns)
         failures = self.adapter.counters.estimator_exceptions
         outputs = self.adapter.on_features(msg)
-        t_ns = stamp_to_ns(msg.header.stamp)
         pubs = Publications()
         if self.adapter.counters.estimator_exceptions != failures:
             pubs.path = self._forget_after_failure(max(self._last_data_ns, t_ns))
         self._last_data_ns = max(self._last_data_ns, t_ns)
         self._add_keyframes(outputs, pubs)
         return pubs
+
+    def _observe_lag(self, now_ns: int | None, t_ns: int) -> None:
+        """Shed or restore load when the lag behind the inputs crosses its bounds."""
+        if not now_ns:  # no clock, or simulated time before the first /clock
+            return
+        level = self.load.observe(now_ns, t_ns)
+        if level is not None:
+            lowered = level > self.estimator.effort.level
+            effort = self.estimator.set_effort(level)
+            lag = self.load.lag_ns * 1e-9
+            if lowered:
+                self.warn(f"{lag:.2f} s behind the inputs: shedding load, effort level "
+                          f"{level} ({effort.describe()})")
+            else:
+                self.warn(f"caught up with the inputs ({lag:.2f} s behind): effort level "
+                          f"{level}{' (full effort)' if level == 0 else ''}")
 
     def on_camera_info(self, msg: Any) -> None:
         self.adapter.on_camera_info(msg)
@@ -262,8 +284,9 @@ class NodeLogic:
     # ------------------------------------------------------------------ diagnostics
     def report(self) -> DiagnosticReport:
         """The estimator's diagnostic status: level from the tracking state (OK tracking;
-        WARN waiting for rest or initializing, or IMU samples missing since the last report,
-        or no IMU data lately; ERROR recovering or lost), and the key values."""
+        WARN waiting for rest or initializing, degraded (shedding load to keep up), IMU
+        samples missing since the last report, or no IMU data lately; ERROR recovering or
+        lost), and the key values."""
         est = self.estimator
         stats = est.stats
         state = est.state
@@ -274,6 +297,10 @@ class NodeLogic:
         if new_missing and level == DIAGNOSTIC_OK:
             level = DIAGNOSTIC_WARN
             message = f"{message}; {new_missing} IMU samples missing since the last report"
+        if est.effort.level > 0:
+            level = max(level, DIAGNOSTIC_WARN)
+            message = (f"degraded: {self.load.lag_ns * 1e-9:.2f} s behind the inputs, effort "
+                       f"level {est.effort.level} ({est.effort.describe()}); {message}")
         silent_s = (None if self._last_imu_wall is None
                     else self._wall_clock() - self._last_imu_wall)
         if silent_s is not None and silent_s > IMU_SILENCE_WARN_S:
@@ -291,6 +318,10 @@ class NodeLogic:
             ("tracked_features", stats.tracks_in_graph),
             ("last_solve_ms", f"{stats.last_solve_ms:.1f}"),
             ("last_update_ms", f"{last.update_ms:.1f}" if last else "n/a"),
+            ("effort_level", est.effort.level),
+            ("input_lag_ms", f"{self.load.lag_ns * 1e-6:.0f}"),
+            ("input_lag_worst_ms", f"{self.load.worst_lag_ns * 1e-6:.0f}"),
+            ("effort_raised", self.load.raised),
             ("solver_failures", stats.solver_failures),
             ("divergences", stats.divergences),
             ("resets", stats.resets),

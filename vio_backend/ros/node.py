@@ -169,10 +169,10 @@ class VioNode(Node):
                 SubscriptionEventCallbacks(incompatible_qos=incompatible)))
 
     def _on_imu(self, msg: Imu) -> None:
-        self._publish(self.logic.on_imu(msg))
+        self._publish(self.logic.on_imu(msg, self.get_clock().now().nanoseconds))
 
     def _on_features(self, msg: PointCloud) -> None:
-        self._publish(self.logic.on_features(msg))
+        self._publish(self.logic.on_features(msg, self.get_clock().now().nanoseconds))
 
     def _on_reset(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
         self.get_logger().warning("reset requested: the estimator waits for rest again")
