@@ -29,6 +29,7 @@ from gtsam.symbol_shorthand import B, V, X
 
 from . import dynamic_init
 from .config import Config
+from .effort import Effort, effort_levels
 from .isam2_backend import Isam2Backend, SolverError
 from .keyframes import KeyframeDecision, KeyframePolicy
 from .imu_buffer import ImuBuffer
@@ -114,6 +115,8 @@ class Estimator:
         self.propagator = ImuPropagator(self.pim_params)
         self.stats = EstimatorStats()
         self.vision = TrackFactors(cfg, self.stats)
+        self.efforts = effort_levels(cfg)
+        self.effort: Effort = self.efforts[0]
         self.state = TrackingState.WAITING_FOR_REST
         self.reason = "no IMU data yet"
         self._pending: deque[FeatureFrame] = deque()
@@ -144,8 +147,13 @@ class Estimator:
         return self._drain()
 
     def add_features(self, frame: FeatureFrame) -> list[KeyframeOutput]:
-        """Queue one image's tracks; it is processed once the IMU covers its stamp."""
+        """Queue one image's tracks; it is processed once the IMU covers its stamp.
+
+        Only cam0's rows are used (the configuration calibrates one camera), one per track.
+        """
         self.stats.frames += 1
+        frame, refused = frame.of_camera(0)
+        self.stats.features_refused += refused
         if self._pending and frame.t_ns <= self._pending[-1].t_ns:
             return []  # stale or repeated image: its interval would be empty
         if self._last is not None and frame.t_ns <= self._last.t_ns:
@@ -172,6 +180,19 @@ class Estimator:
         self.state = TrackingState.WAITING_FOR_REST
         self.reason = reason
 
+    def set_effort(self, level: int) -> Effort:
+        """Work per keyframe at ``level`` of ``effort_levels`` (0: as configured), from the
+        next keyframe on; a host that falls behind its inputs lowers it (see effort.py)."""
+        self.effort = self.efforts[max(0, min(level, len(self.efforts) - 1))]
+        self._apply_effort()
+        return self.effort
+
+    def _apply_effort(self) -> None:
+        self.vision.max_features = self.effort.max_features
+        self.policy.min_interval_ns = int(self.effort.min_keyframe_interval_s * 1e9)
+        if self._backend is not None and hasattr(self._backend, "max_iterations"):
+            self._backend.max_iterations = self.effort.max_iterations
+
     @property
     def latest(self) -> _Last | None:
         return self._last
@@ -182,8 +203,7 @@ class Estimator:
         for the fixed-lag backend."""
         if self._backend is None:
             return 0
-        return sum(1 for key in self._backend.estimate.keys()
-                   if gtsam.Symbol(key).chr() == ord("x"))
+        return self._backend.num_states
 
     # ------------------------------------------------------------------ processing
     def _drain(self) -> list[KeyframeOutput]:
@@ -272,6 +292,7 @@ class Estimator:
         bias_sigmas = np.r_[np.full(3, cfg["init.acc_bias_sigma"]),
                             np.full(3, cfg["init.gyro_bias_sigma"])]
         self._backend = self._backend_factory(cfg)
+        self._apply_effort()
         self._next_index = 0
         state = _Last(frame.t_ns, pose, np.zeros(3), bias, pose_cov, vel_cov)
         self.init_info = InitInfo("rest" if check.by_images else "rest (IMU only)",
@@ -317,6 +338,7 @@ class Estimator:
             figures.tracks, (window[-1].t_ns - window[0].t_ns) * 1e-9, self._motion_attempts,
             figures.duration_ms)
         self._backend = self._backend_factory(self.cfg)
+        self._apply_effort()
         self._next_index = 0
         output = self._start_graph(state, result.bias_cov, frame, start,
                                    f"initialized in motion (scale {figures.scale:.3g}, "
@@ -631,6 +653,7 @@ class Estimator:
         self._recovered_at = self._next_index
         try:
             self._backend = self._backend_factory(self.cfg)
+            self._apply_effort()
             output = self._start_graph(state, np.diag(bias_sigmas**2), frame, start, reason)
         except SolverError as exc:
             # keep the propagated state, but the solved marginal: the next try inflates
