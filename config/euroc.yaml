@@ -2,7 +2,7 @@
 # Every parameter is described in README.md (Configuration reference).
 vio_backend:
   ros__parameters:
-    backend: isam2
+    backend: fixed_lag
     imu:
       gyroscope_noise_density: 0.00016968
       accelerometer_noise_density: 0.002
@@ -100,7 +100,7 @@ vio_backend:
       fej_states: landmarks
       edge_policy: landmark
       ablation_depth: 20
-      max_iterations: 3
+      max_iterations: 2
       relative_error_tol: 0.0001
     recovery:
       max_speed: 20.0

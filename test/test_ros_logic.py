@@ -155,7 +155,7 @@ def test_diagnostics_content(run):
     assert float(values["last_solve_ms"]) > 0
     assert int(values["imu_messages"]) == sum(1 for r in record if r[0] == "/imu0")
     assert values["imu_samples_missing"] == "0" and values["time_jumps"] == "0"
-    assert values["input_queue_depth"] == "800" and values["backend"] == "isam2"
+    assert values["input_queue_depth"] == "800" and values["backend"] == "fixed_lag"
     assert values["imu_gaps_bridged"] == str(est.stats.imu_gaps - est.stats.imu_gap_restarts)
     assert values["imu_gap_restarts"] == str(est.stats.imu_gap_restarts)
     for key in ("solver_failures", "imu_refused", "features_dropped",

@@ -55,8 +55,10 @@ EUROC_T_BC = (
 )
 
 PARAMETERS: tuple[ParamSpec, ...] = (
-    _p("backend", "isam2", "Smoother: 'isam2' (incremental full smoothing) or 'fixed_lag' "
-       "(sliding window with FEJ marginalization prior).", choices=("isam2", "fixed_lag")),
+    _p("backend", "fixed_lag", "Smoother: 'fixed_lag' (sliding window with FEJ "
+       "marginalization prior: time and memory per keyframe bounded, the default for a live "
+       "node) or 'isam2' (incremental full smoothing: its memory grows with the run, about "
+       "0.4 GB a minute at 6-10 keyframes a second).", choices=("isam2", "fixed_lag")),
     # --- IMU noise (Kalibr / EuRoC conventions) ---
     _p("imu.gyroscope_noise_density", 1.6968e-04, "Gyro white noise [rad/s/sqrt(Hz)].", min=0.0),
     _p("imu.accelerometer_noise_density", 2.0e-3, "Accel white noise [m/s^2/sqrt(Hz)].", min=0.0),
@@ -191,7 +193,7 @@ PARAMETERS: tuple[ParamSpec, ...] = (
        "track with new observations only.", choices=("landmark", "restart")),
     _p("fixed_lag.ablation_depth", 20, "With fixed_lag.fej false: how many of the latest "
        "marginalizations the relinearized prior is rebuilt from.", min=1, max=10000),
-    _p("fixed_lag.max_iterations", 3, "Levenberg-Marquardt iterations per keyframe.", min=1,
+    _p("fixed_lag.max_iterations", 2, "Levenberg-Marquardt iterations per keyframe.", min=1,
        max=100),
     _p("fixed_lag.relative_error_tol", 1e-4, "Stop iterating when the error decreases by less "
        "than this fraction.", min=0.0, max=1.0),
