@@ -236,3 +236,28 @@ def test_relinearizing_the_prior_creates_yaw_information_fej_does_not():
     assert restart > 0.8
     # every state the prior touches frozen (translation carried along): no leak at all
     assert every_state > 0.99
+
+
+def test_growing_smart_factors_in_place_solves_exactly_as_rebuilding_them(monkeypatch):
+    """The window relinearizes every factor at every solve, so a factor grown in place
+    (with the key index told) must give the very solution of rebuilding it."""
+    cfg = Config({"backend": "fixed_lag"})
+    recording = synthetic_recording(cfg, TrackParams(), seed=5, duration_s=12.0)
+    in_place = []
+    update = FixedLagBackend.update
+
+    def spy(self, factors, values, timestamps, remove, affected=None):
+        in_place.append(len(affected or {}))
+        return update(self, factors, values, timestamps, remove, affected)
+
+    monkeypatch.setattr(FixedLagBackend, "update", spy)
+    grown = feed.run(Estimator(cfg), recording)
+    assert sum(in_place) > 1000  # most tracks grew in place
+    monkeypatch.setattr(FixedLagBackend, "grows_factors_in_place", False)
+    rebuilt = feed.run(Estimator(cfg), recording)
+    assert len(grown) == len(rebuilt) > 50
+    for a, b in zip(grown, rebuilt):
+        assert a.estimate.t_ns == b.estimate.t_ns
+        assert np.allclose(a.estimate.p_WB, b.estimate.p_WB, atol=1e-7)
+        assert np.allclose(a.estimate.pose_cov, b.estimate.pose_cov, rtol=1e-5, atol=1e-12)
+    assert grown[-1].tracks_in_graph > 20

@@ -311,12 +311,13 @@ class Estimator:
         # across a gap the prediction is too uncertain to gate new observations with
         ended = self.vision.observe(k, frame, pose=None if bridged else pose_k)
         stamps = self._stamps(k, frame.t_ns)
-        remove, added = self.vision.changes(self._backend, k, frame.t_ns, ended, pose_k,
-                                            factors, values, stamps)
+        changes = self.vision.changes(self._backend, k, frame.t_ns, ended, pose_k,
+                                      factors, values, stamps)
 
         solve_start = time.perf_counter()
         try:
-            slots = self._backend.update(factors, values, stamps, remove)
+            slots = self._backend.update(factors, values, stamps, changes.remove,
+                                         changes.affected())
             if bridged:  # the prediction across a gap is far off: converge before gating
                 self._backend.refine(BRIDGE_ITERATIONS)
         except SolverError as exc:
@@ -324,8 +325,8 @@ class Estimator:
         solve_ms = (time.perf_counter() - solve_start) * 1e3
         self._next_index += 1
         self.vision.remove_next = []
-        self.vision.record_slots(added, slots[first_smart:])
-        grown = list({id(t): t for t, _ in added}.values())
+        self.vision.record_slots(changes.added, slots[first_smart:])
+        grown = changes.tracks()
         self.vision.restart_folded(self._backend, grown)
         self.imu.consume_until(frame.t_ns)
         self.policy.accept(frame)

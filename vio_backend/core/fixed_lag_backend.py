@@ -86,6 +86,7 @@ class FixedLagBackend:
     """The backend interface of ``Isam2Backend``: update / estimate / joint_covariance."""
 
     name = "fixed_lag"
+    grows_factors_in_place = True  # every solve linearizes every factor afresh
 
     def __init__(self, cfg: Config) -> None:
         self.lag_s = cfg["fixed_lag.lag_s"]
@@ -113,12 +114,18 @@ class FixedLagBackend:
 
     # ------------------------------------------------------------------ interface
     def update(self, factors: gtsam.NonlinearFactorGraph, values: gtsam.Values,
-               timestamps: dict[int, float], remove: list[int]) -> list[int]:
+               timestamps: dict[int, float], remove: list[int],
+               affected: dict[int, list[int]] | None = None) -> list[int]:
         """Add factors and values, remove factors by slot, solve, then marginalize the
-        keyframes older than the lag. Returns the new factors' slots."""
+        keyframes older than the lag. Returns the new factors' slots. ``affected``: slot ->
+        keys newly added to a factor already in the window (grown in place); every solve
+        linearizes every factor afresh, so only the key index needs them."""
         with solver_errors():
             for slot in remove:
                 self._remove(slot)
+            for slot, keys in (affected or {}).items():
+                for key in keys:
+                    self._key_slots.setdefault(key, set()).add(slot)
             slots = [self._insert(factors.at(i)) for i in range(factors.size())]
             self._theta.insert(values)
             self._timestamps.update(timestamps)

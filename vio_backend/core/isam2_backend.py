@@ -63,6 +63,7 @@ class Isam2Backend:
     """
 
     name = "isam2"
+    grows_factors_in_place = False
 
     def __init__(self, cfg: Config) -> None:
         self._params = isam2_params(cfg)
@@ -73,9 +74,17 @@ class Isam2Backend:
         self.num_states = 0  # pose keys in the graph
 
     def update(self, factors: gtsam.NonlinearFactorGraph, values: gtsam.Values,
-               timestamps: dict[int, float], remove: list[int]) -> list[int]:
-        """Add factors and values, remove factors by slot; returns the new factors' slots."""
+               timestamps: dict[int, float], remove: list[int],
+               affected: dict[int, list[int]] | None = None) -> list[int]:
+        """Add factors and values, remove factors by slot; returns the new factors' slots.
+
+        ``affected`` (factors grown in place) must be empty: ``grows_factors_in_place`` is
+        False. Told of a grown smart factor through ``newAffectedKeys``, iSAM2 kept solving
+        with its cached linearization for a while (the bundled bag's ATE went from 0.050
+        to 0.061 m), so grown factors are rebuilt and their old slots removed instead."""
         del timestamps
+        if affected:
+            raise ValueError("iSAM2 takes grown factors as new ones, not grown in place")
         update_params = gtsam.ISAM2UpdateParams()
         update_params.removeFactorIndices = list(remove)
         with solver_errors():

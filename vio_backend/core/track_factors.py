@@ -10,6 +10,7 @@ solution). The backend is passed in, since a recovery replaces it.
 """
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Any
 
 import gtsam
@@ -25,6 +26,27 @@ from .types import EstimatorStats, FeatureFrame
 # A new observation of a triangulated track is refused before the solve when it is this
 # many times beyond the gate: the IMU-predicted pose is less certain than a solved one.
 PREDICTION_GATE_FACTOR = 3.0
+
+
+@dataclass
+class TrackChanges:
+    """The vision side of one update: factor slots to remove; (track, keyframe) of every
+    factor appended to the update's graph (keyframe None for a smart factor, else the
+    projection factor of that keyframe); and the tracks whose factor in the graph was
+    grown in place, with its new keys."""
+
+    remove: list[int]
+    added: list[tuple[Track, int | None]]
+    grown: list[tuple[Track, list[int]]]
+
+    def affected(self) -> dict[int, list[int]]:
+        """Slot -> new keys of the factors grown in place."""
+        return {track.slot: keys for track, keys in self.grown}
+
+    def tracks(self) -> list[Track]:
+        """Every track whose factors changed, once."""
+        touched = [t for t, _ in self.added] + [t for t, _ in self.grown]
+        return list({id(t): t for t in touched}.values())
 
 
 class TrackFactors:
@@ -77,13 +99,15 @@ class TrackFactors:
 
     def changes(self, backend: Any, k: int, t_ns: int, ended: list[Track],
                 predicted: gtsam.Pose3, factors: gtsam.NonlinearFactorGraph,
-                values: gtsam.Values, stamps: dict[int, float]
-                ) -> tuple[list[int], list[tuple[Track, int | None]]]:
-        """Slots to remove, and (track, keyframe) of every factor appended to ``factors``
-        (keyframe None for a smart factor, else the projection factor of that keyframe).
+                values: gtsam.Values, stamps: dict[int, float]) -> TrackChanges:
+        """What the next update changes on the vision side (see ``TrackChanges``).
 
-        A smart track in the graph is rebuilt when its observations changed (a new one, or
-        an outlier removed); the old factor goes by slot in the same update. Other tracks
+        A smart track in the graph whose factor only lacks new observations gets them added
+        to that factor in place where the backend allows it (``grows_factors_in_place``: the
+        fixed-lag window, which linearizes every factor at every solve), and the update is
+        told the factor's new keys. Otherwise, and for a track that lost an observation (an
+        outlier, or the oldest beyond ``tracks.max_observations``), the factor is rebuilt
+        and the old one goes by slot in the same update. Other tracks
         join once ``_ready_to_join``. In a fixed-lag window with the 'landmark' edge
         policy, a smart track about to lose its oldest keyframe to marginalization becomes
         an explicit landmark first (see ``_to_landmark``); a landmark track then gets one
@@ -91,8 +115,10 @@ class TrackFactors:
         """
         in_window = _window_keyframes(backend, k)
         leaving = self._leaving_keyframes(backend, t_ns)
+        in_place = getattr(backend, "grows_factors_in_place", False)
         remove = list(self.remove_next)
         added: list[tuple[Track, int | None]] = []
+        grown: list[tuple[Track, list[int]]] = []
         tracks = [t for t in ended if t.in_graph] + list(self.tracks.tracks.values())
         candidates = []
         for track in tracks:
@@ -112,17 +138,29 @@ class TrackFactors:
                 if leaving and track.point_W is not None and leaving & set(track.keyframes):
                     remove.append(track.slot)
                     added += self._to_landmark(track, factors, values, stamps, t_ns)
+                elif track.dirty and in_place and track.factor is not None:
+                    keys = [X(kf) for kf in track.keyframes[track.factor_len:]]
+                    for kf, uv in zip(track.keyframes[track.factor_len:],
+                                      track.uv[track.factor_len:]):
+                        track.factor.add(uv, X(kf))
+                    track.factor_len, track.dirty = len(track), False
+                    grown.append((track, keys))
                 elif track.dirty:
                     remove.append(track.slot)
                     if len(track) >= 2:
-                        factors.add(self.smart.build(track))
-                        added.append((track, None))
+                        self._add_smart(track, factors, added)
                     else:
                         track.in_graph, track.slot = False, None
             elif id(track) in joining:
-                factors.add(self.smart.build(track))
-                added.append((track, None))
-        return remove, added
+                self._add_smart(track, factors, added)
+        return TrackChanges(remove, added, grown)
+
+    def _add_smart(self, track: Track, factors: gtsam.NonlinearFactorGraph,
+                   added: list[tuple[Track, int | None]]) -> None:
+        track.factor = self.smart.build(track)
+        track.factor_len = len(track)
+        factors.add(track.factor)
+        added.append((track, None))
 
     def _to_landmark(self, track: Track, factors: gtsam.NonlinearFactorGraph,
                      values: gtsam.Values, stamps: dict[int, float],
@@ -136,7 +174,7 @@ class TrackFactors:
         key = gtsam.symbol("l", track.track_id)
         values.insert(key, gtsam.Point3(*track.point_W))
         stamps[key] = t_ns * 1e-9
-        track.landmark, track.slot = key, None
+        track.landmark, track.slot, track.factor = key, None, None
         for i in range(len(track)):
             factors.add(self.smart.projection(track, i, key))
         self.stats.tracks_to_landmarks += 1

@@ -8,6 +8,7 @@ track that is not seen in an image is finished.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -32,6 +33,10 @@ class Track:
     ended: bool = False
     landmark: int | None = None  # key of its explicit landmark, once it has one
     obs_slots: dict[int, int] = field(default_factory=dict)  # keyframe -> projection slot
+    # the smart factor in the graph, while it holds the first ``factor_len`` observations
+    # exactly (so new ones can be added to it in place); None once any was removed
+    factor: Any = None
+    factor_len: int = 0
 
     def __len__(self) -> int:
         return len(self.keyframes)
@@ -47,6 +52,7 @@ class Track:
         del self.keyframes[i], self.xy[i], self.uv[i]
         self.rejected += 1
         self.dirty = True
+        self.factor = None
 
     def restart(self) -> None:
         """Forget every observation: its factor went into a marginalization prior, which
@@ -55,6 +61,7 @@ class Track:
         self.keyframes, self.xy, self.uv = [], [], []
         self.in_graph, self.slot, self.dirty = False, None, False
         self.landmark, self.obs_slots = None, {}
+        self.factor = None
 
     def keep_keyframes(self, keep: set[int] | frozenset[int]) -> None:
         """Drop observations of keyframes that left the window (track not in the graph)."""
@@ -69,6 +76,7 @@ class Track:
         if len(self.keyframes) > count:
             del self.keyframes[:-count], self.xy[:-count], self.uv[:-count]
             self.dirty = True
+            self.factor = None
 
 
 class TrackManager:
