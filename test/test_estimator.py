@@ -118,11 +118,11 @@ class FailingOnce:
         self.inner = Isam2Backend(cfg)
         self.fail_at = fail_at
 
-    def update(self, factors, values, timestamps, remove):
+    def update(self, factors, values, timestamps, remove, affected=None):
         FailingOnce.updates += 1
         if FailingOnce.updates == self.fail_at:
             raise SolverError("Indeterminate linear system detected near x40")
-        return self.inner.update(factors, values, timestamps, remove)
+        return self.inner.update(factors, values, timestamps, remove, affected)
 
     @property
     def estimate(self):
@@ -157,9 +157,9 @@ def test_sixty_second_room_trajectory_within_5_cm():
 class DivergingOnce(FailingOnce):
     """An iSAM2 backend whose n-th solution puts the newest velocity at 30 m/s."""
 
-    def update(self, factors, values, timestamps, remove):
+    def update(self, factors, values, timestamps, remove, affected=None):
         FailingOnce.updates += 1
-        slots = self.inner.update(factors, values, timestamps, remove)
+        slots = self.inner.update(factors, values, timestamps, remove, affected)
         self.bad = FailingOnce.updates == self.fail_at
         self.newest = max((k for k in values.keys() if gtsam.Symbol(k).chr() == ord("v")),
                           default=None)
