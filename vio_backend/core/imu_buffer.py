@@ -9,6 +9,7 @@ stamps are dropped here, at the door.
 from __future__ import annotations
 
 import bisect
+import math
 from collections import deque
 from dataclasses import dataclass
 
@@ -30,7 +31,7 @@ class ImuCounters:
 
 def _beyond(v: np.ndarray, limit: float) -> bool:
     """|v| > limit, without overflowing on absurd values (a corrupt message)."""
-    return bool(np.abs(v).max() > limit or np.linalg.norm(v) > limit)
+    return math.hypot(*v) > limit
 
 
 class ImuBuffer:
@@ -46,6 +47,7 @@ class ImuBuffer:
         self.max_platform_acc = max_platform_acc
         self.gravity = gravity
         self._received: deque[tuple[int, np.ndarray]] = deque(maxlen=window)
+        self._received_sum = np.zeros(3)  # of the accelerations in _received
         self._t: list[int] = []
         self._acc: list[np.ndarray] = []
         self._gyro: list[np.ndarray] = []
@@ -99,11 +101,14 @@ class ImuBuffer:
         specific force over the last few samples (vibration averages out) departs from
         gravity by more than any airframe accelerates. The burst's samples still in the
         buffer are taken out with it, so what is left is an IMU gap."""
+        if len(self._received) == self._received.maxlen:
+            self._received_sum -= self._received[0][1]
         self._received.append((t, acc))
+        self._received_sum += acc
         if len(self._received) < self._received.maxlen or not np.isfinite(self.max_platform_acc):
             return False
-        mean = np.mean([a for _, a in self._received], axis=0)
-        if abs(np.linalg.norm(mean) - self.gravity) <= self.max_platform_acc:
+        mean = self._received_sum / len(self._received)
+        if abs(math.hypot(*mean) - self.gravity) <= self.max_platform_acc:
             return False
         first = self._received[0][0]
         if self._consumed_until is not None:

@@ -32,33 +32,39 @@ class KeyframePolicy:
         self.min_tracked_ratio = cfg["keyframe.min_tracked_ratio"]
         self.focal = float(np.mean(cfg["camera.intrinsics"][:2]))
         self._last_t: int | None = None
-        self._last_xy: dict[int, np.ndarray] = {}
+        self._last_ids = np.zeros(0, dtype=np.int64)  # sorted
+        self._last_xy = np.zeros((0, 2))
 
     def reset(self) -> None:
         self._last_t = None
-        self._last_xy = {}
+        self._last_ids = np.zeros(0, dtype=np.int64)
+        self._last_xy = np.zeros((0, 2))
 
     def decide(self, frame: FeatureFrame) -> KeyframeDecision:
         if self._last_t is None:
             return KeyframeDecision(True, "first", 0.0, 1.0)
         dt = frame.t_ns - self._last_t
-        common = [(self._last_xy[int(t)], frame.xy[i]) for i, t in enumerate(frame.ids)
-                  if int(t) in self._last_xy]
-        ratio = len(common) / max(len(self._last_xy), 1)
+        ids = np.asarray(frame.ids, dtype=np.int64)
+        at = np.minimum(np.searchsorted(self._last_ids, ids), max(len(self._last_ids) - 1, 0))
+        common = (self._last_ids[at] == ids) if len(self._last_ids) else np.zeros(len(ids), bool)
+        ratio = int(common.sum()) / max(len(self._last_ids), 1)
         # median: a few wrong associations must not fake motion (or hide rest)
-        parallax = (float(np.median([np.linalg.norm(a - b) for a, b in common])) * self.focal
-                    if common else 0.0)
+        moved = np.hypot(*(np.asarray(frame.xy)[common] - self._last_xy[at[common]]).T)
+        parallax = float(np.median(moved)) * self.focal if len(moved) else 0.0
         if dt < self.min_interval_ns:
             return KeyframeDecision(False, "too soon", parallax, ratio)
         if dt >= self.max_interval_ns:
             return KeyframeDecision(True, "time", parallax, ratio)
         if parallax >= self.min_parallax_px:
             return KeyframeDecision(True, "parallax", parallax, ratio)
-        if self._last_xy and ratio < self.min_tracked_ratio:
+        if len(self._last_ids) and ratio < self.min_tracked_ratio:
             return KeyframeDecision(True, "tracks lost", parallax, ratio)
         return KeyframeDecision(False, "no new information", parallax, ratio)
 
     def accept(self, frame: FeatureFrame) -> None:
         """Make ``frame`` the reference for the next decisions."""
         self._last_t = frame.t_ns
-        self._last_xy = {int(t): frame.xy[i] for i, t in enumerate(frame.ids)}
+        ids = np.asarray(frame.ids, dtype=np.int64)
+        order = np.argsort(ids, kind="stable")
+        self._last_ids = ids[order]
+        self._last_xy = np.asarray(frame.xy, dtype=float).reshape(-1, 2)[order]
