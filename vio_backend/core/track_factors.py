@@ -107,11 +107,11 @@ class TrackFactors:
         fixed-lag window, which linearizes every factor at every solve), and the update is
         told the factor's new keys. Otherwise, and for a track that lost an observation (an
         outlier, or the oldest beyond ``tracks.max_observations``), the factor is rebuilt
-        and the old one goes by slot in the same update. Other tracks
-        join once ``_ready_to_join``. In a fixed-lag window with the 'landmark' edge
-        policy, a smart track about to lose its oldest keyframe to marginalization becomes
-        an explicit landmark first (see ``_to_landmark``); a landmark track then gets one
-        projection factor per new observation. A track that ended keeps its factors.
+        and the old one goes by slot in the same update. Other tracks join once
+        ``_ready_to_join``. In a fixed-lag window with the 'landmark' edge policy, a smart
+        track about to lose its oldest keyframe to marginalization becomes an explicit
+        landmark first (see ``_to_landmark``); a landmark track then gets one projection
+        factor per new observation. A track that ended keeps its factors.
         """
         in_window = _window_keyframes(backend, k)
         leaving = self._leaving_keyframes(backend, t_ns)
