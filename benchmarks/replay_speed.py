@@ -35,7 +35,7 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("bag", nargs="?", default=str(DEFAULT_BAG))
     parser.add_argument("--runs", type=int, default=3)
-    parser.add_argument("--backend", default="isam2")
+    parser.add_argument("--backend", default="fixed_lag")
     parser.add_argument("--max-features", type=int)
     parser.add_argument("--json", help="write the figures here")
     args = parser.parse_args()
@@ -53,6 +53,7 @@ def main() -> int:
                      "realtime_factor": m["realtime_factor"],
                      "p50_ms": m["keyframe_update_ms"]["p50"],
                      "p99_ms": m["keyframe_update_ms"]["p99"],
+                     "max_ms": m["keyframe_update_ms"]["max"],
                      "ate_rmse_m": m["ate_rmse_m"], "keyframes": m["num_keyframes"]})
         print(f"run {i + 1}: wall {runs[-1]['wall_s']:.1f} s (reading alone {baseline:.1f} s), "
               f"{runs[-1]['realtime_factor']:.2f}x real time, p50 {runs[-1]['p50_ms']:.1f} ms, "
@@ -63,6 +64,7 @@ def main() -> int:
                    max_features=cfg["tracks.max_features"])
     print(f"median of {args.runs}: {summary['realtime_factor']:.2f}x real time, "
           f"keyframe update p50 {summary['p50_ms']:.1f} ms, p99 {summary['p99_ms']:.1f} ms, "
+          f"max {summary['max_ms']:.0f} ms, "
           f"wall / read-only {summary['wall_over_read']:.1f}, ATE {summary['ate_rmse_m']:.3f} m")
     if args.json:
         Path(args.json).write_text(json.dumps(summary, indent=2, sort_keys=True))
