@@ -98,13 +98,13 @@ vio_backend:
       factorization: CHOLESKY
       find_unused_factor_slots: true
     fixed_lag:
-      lag_s: 3.0
+      lag_s: 2.0
       lag_keyframes: 0
       fej: true
       fej_states: landmarks
       edge_policy: landmark
       ablation_depth: 20
-      max_iterations: 2
+      max_iterations: 1
       relative_error_tol: 0.0001
     recovery:
       max_speed: 20.0

@@ -190,7 +190,7 @@ PARAMETERS: tuple[ParamSpec, ...] = (
     _p("isam2.find_unused_factor_slots", True, "Reuse the slots of removed factors (keeps the "
        "factor table from growing with every smart-factor update)."),
     # --- Fixed-lag window ---
-    _p("fixed_lag.lag_s", 3.0, "Window length [s]: older keyframes are marginalized into the "
+    _p("fixed_lag.lag_s", 2.0, "Window length [s]: older keyframes are marginalized into the "
        "prior.", min=0.05, max=600.0),
     _p("fixed_lag.lag_keyframes", 0, "Window length in keyframes; when > 0 it is used instead "
        "of fixed_lag.lag_s.", min=0, max=10000),
@@ -209,7 +209,7 @@ PARAMETERS: tuple[ParamSpec, ...] = (
        "track with new observations only.", choices=("landmark", "restart")),
     _p("fixed_lag.ablation_depth", 20, "With fixed_lag.fej false: how many of the latest "
        "marginalizations the relinearized prior is rebuilt from.", min=1, max=10000),
-    _p("fixed_lag.max_iterations", 2, "Levenberg-Marquardt iterations per keyframe.", min=1,
+    _p("fixed_lag.max_iterations", 1, "Levenberg-Marquardt iterations per keyframe.", min=1,
        max=100),
     _p("fixed_lag.relative_error_tol", 1e-4, "Stop iterating when the error decreases by less "
        "than this fraction.", min=0.0, max=1.0),
