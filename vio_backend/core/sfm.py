@@ -38,6 +38,12 @@ MIN_PARALLAX_PX = 15.0
 # RANSAC thresholds [px] for the essential matrix and PnP, at 1 px feature noise.
 RANSAC_PX = 1.5
 PNP_RANSAC_PX = 3.0
+# Work per attempt, bounded whatever the input: RANSAC iterations of one essential-matrix
+# fit (200 find a 5-point sample of inliers at 99.9 % when half the tracks are inliers),
+# and the frames tried as the reference. Without a bound, tracks that fit no motion made
+# OpenCV run to its 1000 iterations on every frame of the window: 4 s per attempt.
+RANSAC_ITERATIONS = 200
+MAX_PAIRS_TRIED = 5
 # Inliers needed: of the reference pair, and of each PnP.
 MIN_PAIR_INLIERS = 15
 MIN_PNP_INLIERS = 10
@@ -123,19 +129,24 @@ def _reference_pair(tracks: dict[int, dict[int, np.ndarray]], n: int,
     ``p_lc[0]`` hold R, t of x_new = R x_l + t): the oldest frame with enough parallax
     and twice the minimum of inliers, else the one of the most inliers with enough
     parallax (old frames share few tracks with the newest one, young ones little
-    parallax)."""
+    parallax). At most ``MAX_PAIRS_TRIED`` frames are tried, spread over those sharing
+    enough tracks with the newest, oldest first."""
     newest = n - 1
     candidates: list[SfmResult] = []
     best_parallax, most_inliers, most_epipolar, most_flow = 0.0, 0, 0, 0.0
-    for l in range(n - 1):
-        ids = [i for i, obs in tracks.items() if l in obs and newest in obs]
-        if len(ids) < MIN_PAIR_TRACKS:
-            continue
+    shared = {l: [i for i, obs in tracks.items() if l in obs and newest in obs]
+              for l in range(n - 1)}
+    usable = [l for l in range(n - 1) if len(shared[l]) >= MIN_PAIR_TRACKS]
+    if len(usable) > MAX_PAIRS_TRIED:
+        picks = np.linspace(0, len(usable) - 1, MAX_PAIRS_TRIED).round().astype(int)
+        usable = [usable[i] for i in sorted(set(picks))]
+    for l in usable:
+        ids = shared[l]
         a = np.array([tracks[i][l] for i in ids])
         b = np.array([tracks[i][newest] for i in ids])
         most_flow = max(most_flow, float(np.median(np.linalg.norm(a - b, axis=1))))
         E, mask = cv2.findEssentialMat(a, b, K, method=cv2.RANSAC, prob=0.999,
-                                       threshold=RANSAC_PX)
+                                       threshold=RANSAC_PX, maxIters=RANSAC_ITERATIONS)
         if E is None or E.shape != (3, 3):
             continue
         most_epipolar = max(most_epipolar, int(np.count_nonzero(mask)))
