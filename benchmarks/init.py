@@ -74,7 +74,7 @@ def main() -> None:
     parser.add_argument("--speeds", type=float, nargs="+", default=[0.5, 1.0])
     parser.add_argument("--tracks", type=int, nargs="+", default=[30, 100])
     parser.add_argument("--duration", type=float, default=20.0)
-    parser.add_argument("--backend", default="isam2", choices=("isam2", "fixed_lag"))
+    parser.add_argument("--backend", default="fixed_lag", choices=("isam2", "fixed_lag"))
     args = parser.parse_args()
     cfg = Config({"backend": args.backend})
     rows = []
