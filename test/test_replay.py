@@ -37,6 +37,10 @@ def test_bundled_bag_replays_within_the_accuracy_bound(bundled_replay):
     state = metrics["final_state"]
     assert state["state"] == "tracking"
     assert state["estimator"]["solver_failures"] == 0
+    # the bag starts on the floor: a rest start confirmed by the images, and only the
+    # figures that apply to it (a moving start's alignment figures are left out)
+    assert state["init_mode_used"] == "rest"
+    assert set(state["init"]) == {"mode_used", "t_ns", "waited_s"}
     assert set(metrics["keyframe_update_ms"]) >= {"p50", "p95", "p99", "max"}
     for key in ("rpe", "num_keyframes", "wall_time_s", "realtime_factor"):
         assert metrics[key] is not None

@@ -164,8 +164,11 @@ def _final_state(estimator: Estimator, adapter: InputAdapter) -> dict[str, Any]:
                              "inputs": asdict(adapter.counters),
                              "imu_buffer": asdict(estimator.imu.counters)}
     info = estimator.init_info
-    state["init_mode_used"] = info.mode_used if info is not None else None
-    state["init"] = asdict(info) if info is not None else None
+    # metrics.json keeps null for a non-finite number only: a figure that does not apply
+    # (no graph started; a rest start's alignment figures) is left out
+    state["init_mode_used"] = info.mode_used if info is not None else "none"
+    if info is not None:
+        state["init"] = {k: v for k, v in asdict(info).items() if v is not None}
     if estimator.latest is not None:
         nav = estimator.nav_estimate()
         state.update(t_ns=nav.t_ns, position_m=nav.p_WB, velocity_mps=nav.v_W,
