@@ -168,3 +168,82 @@ def test_reprojection_singles_out_a_wrong_observation():
     assert int(np.argmax(rep.whitened)) == 3
     assert rep.whitened[3] > CFG["tracks.outlier_gate_sigma"]
     assert np.delete(rep.whitened, 3).max() < rep.whitened[3] / 2
+
+
+def _gross(index, px=40.0, n=6):
+    offsets = [np.zeros(2)] * n
+    offsets[index] = np.array([px, -px])
+    return offsets
+
+
+def test_a_gross_outlier_silences_the_factor_and_leaving_it_out_names_it():
+    """Past the rejection threshold the smart factor is inactive (zero error whatever the
+    poses), and the worst error at the dragged point need not be the wrong observation's:
+    triangulating without each observation in turn finds it."""
+    builder = SmartFactorBuilder(CFG)
+    poses = _poses(6)
+    gate = CFG["tracks.outlier_gate_sigma"]
+    for index in range(6):
+        track = _track(builder, poses, POINT, _gross(index))
+        assert builder.reprojection(track, _values(poses)).status == "outlier"
+        moved = _values(poses[:-1] + [poses[-1].compose(gtsam.Pose3(gtsam.Rot3(), [0.3, 0, 0]))])
+        assert builder.build(track).error(moved) == 0.0
+        cameras = builder.cameras(_values(poses), track.keyframes)
+        assert list(builder.culprits([track], cameras, gate)) == [index]
+
+
+def _switched(builder, poses, at=3):
+    """A track that reports POINT until ``at``, then another point (a tracker that slid)."""
+    first = _track(builder, poses, POINT)
+    second = _track(builder, poses, POINT + np.array([0.5, -0.4, 1.0]))
+    track = Track(1)
+    for i in range(len(poses)):
+        source = first if i < at else second
+        track.add(i, source.xy[i], source.uv[i])
+    return track
+
+
+def test_two_points_under_one_id_have_no_single_culprit():
+    builder = SmartFactorBuilder(CFG)
+    poses = _poses(6)
+    switched = _switched(builder, poses)
+    assert builder.reprojection(switched, _values(poses)).status == "outlier"
+    short = _track(builder, poses[:2], POINT, [np.zeros(2), np.array([30.0, 0.0])])
+    cameras = builder.cameras(_values(poses), range(6))
+    assert list(builder.culprits([switched, short], cameras,
+                                 CFG["tracks.outlier_gate_sigma"])) == [-1, -1]
+
+
+class _Solved:
+    """A backend stand-in: the gate reads only the estimate."""
+
+    def __init__(self, values):
+        self.estimate = values
+
+
+@pytest.mark.parametrize("kind", ["outlier", "switch"])
+def test_the_post_solve_gate_repairs_a_silenced_track(kind):
+    """A track in the graph whose factor went inactive loses the observation that explains
+    it; one that no observation explains is cut to its newest observation, and its
+    factor leaves at the next update."""
+    from vio_backend.core.track_factors import TrackFactors
+    from vio_backend.core.types import EstimatorStats
+
+    stats = EstimatorStats()
+    factors = TrackFactors(CFG, stats)
+    builder = factors.smart
+    poses = _poses(6)
+    track = (_track(builder, poses, POINT, _gross(2)) if kind == "outlier"
+             else _switched(builder, poses))
+    track.in_graph, track.slot, track.dirty = True, 7, False
+    factors.tracks.tracks[track.track_id] = track
+    factors.gate_solved(_Solved(_values(poses)), [track])
+    if kind == "outlier":
+        assert track.keyframes == [0, 1, 3, 4, 5]
+        assert (stats.outliers_rejected, stats.tracks_cut) == (1, 0)
+        assert track.in_graph and track.dirty  # rebuilt without it at the next update
+        assert builder.reprojection(track, _values(poses)).status == "valid"
+    else:
+        assert track.keyframes == [5]
+        assert (stats.outliers_rejected, stats.tracks_cut) == (0, 1)
+        assert not track.in_graph and factors.remove_next == [7]

@@ -17,8 +17,8 @@ from gtsam.symbol_shorthand import X
 
 from .config import Config
 from .tracks import Track
-from .triangulation import (STATUS_NAMES, VALID, Observations, Triangulated, triangulate,
-                            whitened_errors)
+from .triangulation import (STATUS_NAMES, VALID, Observations, Triangulated, leave_one_out,
+                            triangulate, whitened_errors)
 
 
 def make_params(cfg: Config) -> gtsam.SmartProjectionParams:
@@ -90,17 +90,16 @@ class SmartFactorBuilder:
         """Triangulate every track of ``tracks`` with the cameras of its keyframes
         (``cameras``: keyframe -> camera rotation and position in the world), as the smart
         factors would, and whiten each observation's residual at its track's point."""
-        lengths = [len(t) for t in tracks]
-        starts = np.concatenate([[0], np.cumsum(lengths)]).astype(int)
-        if starts[-1] == 0:
-            obs = Observations(np.zeros((0, 3, 3)), np.zeros((0, 3)), np.zeros((0, 2)), starts)
-        else:
-            kfs = [kf for t in tracks for kf in t.keyframes]
-            obs = Observations(np.array([cameras[kf][0] for kf in kfs]),
-                               np.array([cameras[kf][1] for kf in kfs]),
-                               np.array([uv for t in tracks for uv in t.uv]), starts)
-        return triangulate(obs, self.K_mat, self.sigma, self.rank_tolerance,
-                           self.max_distance_m, self.max_error_px)
+        return triangulate(_observations(tracks, cameras), self.K_mat, self.sigma,
+                           self.rank_tolerance, self.max_distance_m, self.max_error_px)
+
+    def culprits(self, tracks: list[Track], cameras: dict[int, tuple[np.ndarray, np.ndarray]],
+                 gate: float) -> np.ndarray:
+        """Per track, the index of the one observation without which it triangulates
+        validly with every other observation within ``gate``; -1 where none does (see
+        ``triangulation.leave_one_out``)."""
+        return leave_one_out(_observations(tracks, cameras), self.K_mat, self.sigma,
+                             self.rank_tolerance, self.max_distance_m, self.max_error_px, gate)
 
     def cameras(self, values: gtsam.Values,
                 keyframes: Iterable[int]) -> dict[int, tuple[np.ndarray, np.ndarray]]:
@@ -126,6 +125,19 @@ class SmartFactorBuilder:
         behind one."""
         points = np.broadcast_to(np.asarray(point_W, dtype=float), np.shape(p_WC))
         return whitened_errors(self.K_mat, self.sigma, R_WC, p_WC, points, np.asarray(uv))
+
+
+def _observations(tracks: list[Track],
+                  cameras: dict[int, tuple[np.ndarray, np.ndarray]]) -> Observations:
+    """The observations of ``tracks``, flattened, with the camera of each."""
+    lengths = [len(t) for t in tracks]
+    starts = np.concatenate([[0], np.cumsum(lengths)]).astype(int)
+    if starts[-1] == 0:
+        return Observations(np.zeros((0, 3, 3)), np.zeros((0, 3)), np.zeros((0, 2)), starts)
+    kfs = [kf for t in tracks for kf in t.keyframes]
+    return Observations(np.array([cameras[kf][0] for kf in kfs]),
+                        np.array([cameras[kf][1] for kf in kfs]),
+                        np.array([uv for t in tracks for uv in t.uv]), starts)
 
 
 def triangulation_angle_deg(point_W: np.ndarray, centers_W: np.ndarray) -> float:

@@ -20,7 +20,7 @@ from gtsam.symbol_shorthand import X
 from .config import Config
 from .smart_factors import SmartFactorBuilder
 from .tracks import Track, TrackManager
-from .triangulation import VALID
+from .triangulation import BEHIND_CAMERA, OUTLIER, VALID
 from .types import EstimatorStats, FeatureFrame
 
 # A new observation of a triangulated track is refused before the solve when it is this
@@ -219,6 +219,7 @@ class TrackFactors:
         cameras.update(self.smart.cameras(_pose_values(k, predicted), [k]))
         found = self.smart.reprojections(candidates, cameras)
         gate = self.cfg["tracks.outlier_gate_sigma"]
+        self._repair(candidates, found.status, cameras, gate)
         joining = set()
         for i, track in enumerate(candidates):
             if found.status[i] != VALID:
@@ -226,8 +227,7 @@ class TrackFactors:
             errors = found.errors(i)
             worst = int(np.argmax(errors))
             if errors[worst] > gate:
-                track.remove_observation(track.keyframes[worst])
-                self.stats.outliers_rejected += 1
+                self._reject(track, worst)
                 continue
             # a point next to the cameras is a degenerate triangulation (tiny baseline with
             # a wrong observation), whatever angle it subtends
@@ -269,8 +269,9 @@ class TrackFactors:
         smart = [t for t in tracks if t.landmark is None]
         if not smart:
             return
-        found = self.smart.reprojections(
-            smart, self.smart.cameras(estimate, {kf for t in smart for kf in t.keyframes}))
+        cameras = self.smart.cameras(estimate, {kf for t in smart for kf in t.keyframes})
+        found = self.smart.reprojections(smart, cameras)
+        self._repair(smart, found.status, cameras, gate)
         for i, track in enumerate(smart):
             if found.status[i] != VALID:
                 continue
@@ -278,12 +279,48 @@ class TrackFactors:
             errors = found.errors(i)
             worst = int(np.argmax(errors))
             if errors[worst] > gate:
-                track.remove_observation(track.keyframes[worst])
-                track.point_W = None
-                self.stats.outliers_rejected += 1
-                if len(track) < 2:
-                    self.remove_next.append(track.slot)
-                    track.in_graph, track.slot = False, None
+                self._reject(track, worst)
+
+    def _reject(self, track: Track, i: int) -> None:
+        """Drop observation ``i`` of ``track`` as an outlier; a track in the graph left with
+        fewer than two observations leaves it."""
+        track.remove_observation(track.keyframes[i])
+        track.point_W = None
+        self.stats.outliers_rejected += 1
+        if track.in_graph and len(track) < 2:
+            self.remove_next.append(track.slot)
+            track.in_graph, track.slot = False, None
+
+    def _repair(self, tracks: list[Track], status: np.ndarray,
+                cameras: dict[int, tuple[np.ndarray, np.ndarray]], gate: float) -> None:
+        """Tracks whose triangulation failed on their own observations: an outlier past the
+        smart factor's rejection threshold, or a point dragged behind a camera. Their
+        factors are inactive (GTSAM zeroes an invalid smart factor), so they constrain
+        nothing until fixed: the observation that explains the failure goes
+        (``leave_one_out``). A track that no single observation explains (two points under
+        one id: the front-end switched points, or several outliers) is cut to its newest
+        observation, which starts it over. Behind-camera tracks with no culprit are left
+        alone: a distant point seen with little parallax triangulates behind the cameras
+        until its baseline grows."""
+        broken = [i for i, code in enumerate(status) if code in (OUTLIER, BEHIND_CAMERA)]
+        if not broken:
+            return
+        culprits = self.smart.culprits([tracks[i] for i in broken], cameras, gate)
+        for i, culprit in zip(broken, culprits):
+            track = tracks[i]
+            if culprit >= 0:
+                self._reject(track, int(culprit))
+            elif status[i] == OUTLIER:
+                self._cut(track)
+
+    def _cut(self, track: Track) -> None:
+        """Start ``track`` over from its newest observation (its factor, inactive, leaves)."""
+        if track.in_graph:
+            self.remove_next.append(track.slot)
+            track.in_graph, track.slot = False, None
+        del track.keyframes[:-1], track.xy[:-1], track.uv[:-1]
+        track.factor, track.point_W, track.dirty = None, None, True
+        self.stats.tracks_cut += 1
 
     def _gate_landmark(self, track: Track, estimate: gtsam.Values, gate: float) -> None:
         """The same gate for a landmark track: its worst observation still in the window

@@ -132,6 +132,45 @@ def triangulate(obs: Observations, K: np.ndarray, sigma: float, rank_tolerance: 
                         min_range, whitened, starts)
 
 
+def leave_one_out(obs: Observations, K: np.ndarray, sigma: float, rank_tolerance: float,
+                  max_distance_m: float, max_error_px: float, gate: float) -> np.ndarray:
+    """Per track, the one observation whose removal leaves a valid triangulation with every
+    other observation within ``gate`` (whitened), the removal leaving the smallest worst
+    error; -1 where no single removal does, and for tracks of fewer than three.
+
+    A gross outlier does not just stand out at the point the track triangulates to: it
+    drags the point, and past ``max_error_px`` (or behind a camera) the whole track is
+    invalid, its smart factor inactive, and the worst error at the dragged point names no
+    culprit. Triangulating the track without each of its observations in turn does."""
+    n = obs.num_tracks
+    lengths = np.diff(obs.starts)
+    culprit = np.full(n, -1)
+    tried = np.flatnonzero(lengths >= 3)
+    if len(tried) == 0:
+        return culprit
+    rows, sub_lengths, dropped = [], [], []
+    for t in tried:
+        span = np.arange(obs.starts[t], obs.starts[t + 1])
+        for j in range(len(span)):
+            rows.append(np.delete(span, j))
+            sub_lengths.append(len(span) - 1)
+            dropped.append(j)
+    index = np.concatenate(rows)
+    starts = np.concatenate([[0], np.cumsum(sub_lengths)]).astype(int)
+    found = triangulate(Observations(obs.R_WC[index], obs.p_WC[index], obs.uv[index], starts),
+                        K, sigma, rank_tolerance, max_distance_m, max_error_px)
+    worst = np.full(len(sub_lengths), np.inf)
+    ok = found.status == VALID
+    worst[ok] = np.maximum.reduceat(found.whitened, starts[:-1])[ok]
+    first = np.concatenate([[0], np.cumsum(lengths[tried])[:-1]]).astype(int)
+    best = np.minimum.reduceat(worst, first)
+    for k, t in enumerate(tried):
+        if best[k] <= gate:
+            candidates = worst[first[k]:first[k] + lengths[t]]
+            culprit[t] = dropped[first[k] + int(np.argmin(candidates))]
+    return culprit
+
+
 def _max_ray_angles_deg(centers: np.ndarray, points: np.ndarray,
                         starts: np.ndarray) -> np.ndarray:
     """Per track, the largest angle at the point between the rays to two of its camera

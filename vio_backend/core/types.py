@@ -123,6 +123,7 @@ class EstimatorStats:
     outliers_rejected: int = 0
     zero_velocity_updates: int = 0
     tracks_restarted: int = 0
+    tracks_cut: int = 0  # started over: no single observation explained their failure
     tracks_to_landmarks: int = 0
     tracks_in_graph: int = 0
     # rows of a feature frame the core left out: another camera's, a repeated id, a
