@@ -158,6 +158,8 @@ def test_diagnostics_content(run):
     assert values["input_queue_depth"] == "800" and values["backend"] == "fixed_lag"
     assert values["imu_gaps_bridged"] == str(est.stats.imu_gaps - est.stats.imu_gap_restarts)
     assert values["imu_gap_restarts"] == str(est.stats.imu_gap_restarts)
+    assert int(values["outliers_rejected"]) == est.stats.outliers_rejected > 0
+    assert int(values["tracks_cut"]) == est.stats.tracks_cut
     for key in ("solver_failures", "imu_refused", "features_dropped",
                 "middleware_messages_lost", "imu_out_of_order_dropped"):
         assert key in values

@@ -327,6 +327,8 @@ class NodeLogic:
             ("resets", stats.resets),
             *_init_values(est.init_info),
             ("outliers_rejected", stats.outliers_rejected),
+            # tracks started over because no single observation explained their failure
+            ("tracks_cut", stats.tracks_cut),
             ("zero_velocity_updates", stats.zero_velocity_updates),
             # the estimator's answer to IMU gaps: bridged (tracks kept) or restarted
             ("imu_gaps_bridged", stats.imu_gaps - stats.imu_gap_restarts),
