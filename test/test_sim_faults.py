@@ -224,6 +224,46 @@ def test_wrong_associations_swap_ids_in_pairs(stream):
     assert swapped == record["features"] == 81 * 6
 
 
+def test_track_switches_follow_the_nearest_feature_until_it_leaves(stream):
+    faulty, (record,) = inject(stream, "track-switches:fraction=0.1")
+    follows: dict[int, int] = {}
+    ended: set[int] = set()
+    switches = 0
+    for before, after in zip(of_topic(stream, "/cam0/features"),
+                             of_topic(faulty, "/cam0/features")):
+        a, b = m.features_from_msg(before.msg).frame, m.features_from_msg(after.msg).frame
+        true = {int(t): xy for t, xy in zip(a.ids, a.xy)}
+        reported = {int(t): xy for t, xy in zip(b.ids, b.xy)}
+        assert len(reported) == len(b)                       # one row per track
+        assert not ended & set(reported)                     # an ended track stays ended
+        for track, target in list(follows.items()):          # switched: the point it took
+            if target in true:
+                np.testing.assert_array_equal(reported[track], true[target])
+            else:
+                assert track not in reported
+                ended.add(track)
+                del follows[track]
+        new, free = 0, len(b) - len(follows)
+        for track, xy in reported.items():
+            if track in follows:
+                continue
+            if track in true and np.array_equal(xy, true[track]):
+                continue                                     # its own point
+            others = [t for t in true if t != track]
+            nearest = min(others, key=lambda t: float(np.sum((true[t] - true[track]) ** 2)))
+            np.testing.assert_array_equal(xy, true[nearest])
+            follows[track] = nearest
+            new += 1
+        assert new == min(round(0.1 * len(b)), free)          # of those still free
+        switches += new
+    assert switches == record["switches"] > 50 and len(ended) == record["ended"] > 0
+    again, _ = inject(stream, "track-switches:fraction=0.1")
+    for x, y in zip(of_topic(faulty, "/cam0/features"), of_topic(again, "/cam0/features")):
+        fx, fy = m.features_from_msg(x.msg).frame, m.features_from_msg(y.msg).frame
+        np.testing.assert_array_equal(fx.ids, fy.ids)
+        np.testing.assert_array_equal(fx.xy, fy.xy)
+
+
 def test_malformed_cycles_through_the_kinds(stream):
     faulty, (record,) = inject(stream, "malformed:fraction=0.1")
     assert record["messages"] == 8 and record["kinds"] == {

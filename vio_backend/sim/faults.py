@@ -311,6 +311,64 @@ def _wrong_associations(stream: list[StreamMessage], params: dict[str, Any],
     return stream, {"features": swapped, "images": images}
 
 
+def _track_switches(stream: list[StreamMessage], params: dict[str, Any],
+                    ctx: FaultContext, rng: np.random.Generator
+                    ) -> tuple[list[StreamMessage], dict[str, Any]]:
+    """In every image, a fraction of the tracks jump onto the nearest other feature in the
+    image and follow it from then on (a KLT tracker sliding onto the next corner): the
+    track's id reports that point's measurement in every later image, and the track ends
+    when the point it follows leaves the view. The point keeps its own track too."""
+    stream = list(stream)
+    follows: dict[int, int] = {}   # switched track id -> id of the point it now reports
+    ended: set[int] = set()
+    switches = images = 0
+    for i in _indices(stream, TOPIC_FEATURES, _window(params, ctx)):
+        msg = stream[i].msg
+        index = _channel(msg, "id")
+        if index is None or not msg.points:
+            continue
+        ids = np.asarray(msg.channels[index].values, dtype=float).astype(np.int64)
+        row_of = {int(t): j for j, t in enumerate(ids)}
+        xy = np.array([[p.x, p.y] for p in msg.points], dtype=float)
+        rows: list[tuple[int, int]] = []  # (track id, row of the original it reports)
+        for j, track in enumerate(int(t) for t in ids):
+            if track in ended or track in follows:
+                continue
+            rows.append((track, j))
+        for track, target in sorted(follows.items()):
+            if target in row_of:
+                rows.append((track, row_of[target]))
+            else:
+                ended.add(track)
+        for track in ended:
+            follows.pop(track, None)
+        free = [k for k, (track, j) in enumerate(rows)
+                if track not in follows and np.all(np.isfinite(xy[j]))]
+        count = min(_how_many(params["fraction"], len(rows)), len(free))
+        finite = np.flatnonzero(np.all(np.isfinite(xy), axis=1))
+        for k in (rng.choice(free, count, replace=False) if count else []):
+            track, j = rows[int(k)]
+            others = finite[ids[finite] != track]
+            if len(others) == 0:
+                continue
+            target = int(others[np.argmin(np.sum((xy[others] - xy[j]) ** 2, axis=1))])
+            follows[track] = int(ids[target])
+            rows[int(k)] = (track, target)
+            switches += 1
+        rows.sort(key=lambda r: (r[1], r[0]))
+        take = np.array([j for _, j in rows], dtype=int)
+        channels = []
+        for c, channel in enumerate(msg.channels):
+            values = np.asarray(channel.values, dtype=float)[take]
+            if c == index:
+                values = np.array([track for track, _ in rows], dtype=float)
+            channels.append(replace(channel, values=np.asarray(values, dtype=np.float32)))
+        points = [msg.points[j] for j in take]
+        stream[i] = stream[i]._replace(msg=replace(msg, points=points, channels=channels))
+        images += 1
+    return stream, {"switches": switches, "images": images, "ended": len(ended)}
+
+
 def _malformed_copy(msg: Any, kind: str, ctx: FaultContext, rng: np.random.Generator) -> Any:
     channel_cls = ctx.types.cls("sensor_msgs/msg/ChannelFloat32")
     n = len(msg.points)
@@ -458,6 +516,9 @@ KINDS: dict[str, _Kind] = {
     "wrong-associations": _Kind({"fraction": 0.05, **_WINDOW}, (),
                                 "a fraction of each image's tracks swap ids in pairs",
                                 _wrong_associations),
+    "track-switches": _Kind({"fraction": 0.05, **_WINDOW}, (),
+                            "a fraction of each image's tracks jump onto the nearest other "
+                            "feature and follow it", _track_switches),
     "malformed": _Kind({"fraction": 0.05, **_WINDOW}, (),
                        "a fraction of the feature messages empty, unnamed, with an extra "
                        "channel or with mismatched channel lengths", _malformed),
