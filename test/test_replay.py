@@ -152,12 +152,12 @@ def test_damaged_bag_writes_what_it_computed_and_exits_1(tmp_path, capsys):
 
 
 def test_fixed_lag_replay_is_within_25_percent_of_isam2(bundled_replay, tmp_path):
-    _, isam2_out = bundled_replay
-    out = tmp_path / "fixed_lag"
-    assert cli.main(["replay", str(BUNDLED), "--out", str(out), "--backend", "fixed_lag",
+    _, default_out = bundled_replay  # the default backend: the fixed-lag window
+    out = tmp_path / "isam2"
+    assert cli.main(["replay", str(BUNDLED), "--out", str(out), "--backend", "isam2",
                      "--quiet"]) == 0
-    fixed = json.loads((out / "metrics.json").read_text())
-    full = json.loads((isam2_out / "metrics.json").read_text())
+    fixed = json.loads((default_out / "metrics.json").read_text())
+    full = json.loads((out / "metrics.json").read_text())
     assert fixed["backend"] == "fixed_lag" and full["backend"] == "isam2"
     assert fixed["ate_rmse_m"] <= 1.25 * full["ate_rmse_m"]
     assert fixed["final_state"]["estimator"]["solver_failures"] == 0
