@@ -225,7 +225,7 @@ def test_wrong_associations_swap_ids_in_pairs(stream):
 
 
 def test_track_switches_follow_the_nearest_feature_until_it_leaves(stream):
-    faulty, (record,) = inject(stream, "track-switches:fraction=0.1")
+    faulty, (record,) = inject(stream, "track-switches:fraction=0.1,noise_px=0")
     follows: dict[int, int] = {}
     ended: set[int] = set()
     switches = 0
@@ -257,11 +257,16 @@ def test_track_switches_follow_the_nearest_feature_until_it_leaves(stream):
         assert new == min(round(0.1 * len(b)), free)          # of those still free
         switches += new
     assert switches == record["switches"] > 50 and len(ended) == record["ended"] > 0
-    again, _ = inject(stream, "track-switches:fraction=0.1")
-    for x, y in zip(of_topic(faulty, "/cam0/features"), of_topic(again, "/cam0/features")):
+    noisy, _ = inject(stream, "track-switches:fraction=0.1,noise_px=0.3")
+    focal = CFG.K[0, 0]
+    offsets = []
+    for x, y in zip(of_topic(faulty, "/cam0/features"), of_topic(noisy, "/cam0/features")):
         fx, fy = m.features_from_msg(x.msg).frame, m.features_from_msg(y.msg).frame
-        np.testing.assert_array_equal(fx.ids, fy.ids)
-        np.testing.assert_array_equal(fx.xy, fy.xy)
+        np.testing.assert_array_equal(fx.ids, fy.ids)             # the same switches
+        offsets.append(np.linalg.norm(fx.xy - fy.xy, axis=1) * focal)
+    moved = np.concatenate(offsets)
+    moved = moved[moved > 0]                                       # the followers
+    assert len(moved) > 100 and 0.27 < np.sqrt(np.mean(moved ** 2) / 2) < 0.33
 
 
 def test_malformed_cycles_through_the_kinds(stream):

@@ -247,3 +247,39 @@ def test_the_post_solve_gate_repairs_a_silenced_track(kind):
         assert track.keyframes == [5]
         assert (stats.outliers_rejected, stats.tracks_cut) == (0, 1)
         assert not track.in_graph and factors.remove_next == [7]
+
+
+@pytest.mark.parametrize("slid_first, with_pose", [(True, True), (False, True),
+                                                   (True, False)])
+def test_two_tracks_on_one_spot_feed_one_factor(slid_first, with_pose):
+    """A tracker that slid onto a feature another track follows reports that spot under
+    its own id. Only one of the two observations is kept: with the predicted pose, the
+    one whose triangulated point fits, whichever row comes first; without a prediction,
+    the longer track."""
+    from vio_backend.core.track_factors import TrackFactors
+    from vio_backend.core.types import EstimatorStats, FeatureFrame
+
+    stats = EstimatorStats()
+    factors = TrackFactors(CFG, stats)
+    builder = factors.smart
+    poses = _poses(5)
+    owner = _track(builder, poses[:4], POINT)
+    other_point = POINT + np.array([0.5, -0.4, 1.0])
+    slid = _track(builder, poses[:4], other_point)
+    slid.track_id = 2
+    if with_pose:
+        owner.point_W, slid.point_W = POINT, other_point
+    else:
+        del owner.keyframes[0], owner.xy[0], owner.uv[0]   # the slid track is longer
+    for track in (owner, slid):
+        factors.tracks.tracks[track.track_id] = track
+    spot = _track(builder, poses, POINT, [np.zeros(2)] * 4 + [np.array([0.3, -0.2])])
+    xy = np.array([_track(builder, poses, POINT).xy[4], spot.xy[4]])
+    ids = np.array([1, 2])
+    if slid_first:
+        xy, ids = xy[::-1].copy(), ids[::-1].copy()
+    frame = FeatureFrame(10**9, ids, xy)
+    factors.observe(4, frame, pose=poses[4] if with_pose else None)
+    assert stats.features_duplicate == 1
+    keeper, dropped = (owner, slid) if with_pose else (slid, owner)
+    assert keeper.keyframes[-1] == 4 and dropped.keyframes[-1] == 3

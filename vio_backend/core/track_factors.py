@@ -26,6 +26,8 @@ from .types import EstimatorStats, FeatureFrame
 # A new observation of a triangulated track is refused before the solve when it is this
 # many times beyond the gate: the IMU-predicted pose is less certain than a solved one.
 PREDICTION_GATE_FACTOR = 3.0
+# Two features of one image this close (ideal-pinhole pixels) are one spot under two ids.
+DUPLICATE_PX = 1.0
 
 
 @dataclass
@@ -70,11 +72,47 @@ class TrackFactors:
         """Add keyframe ``k``'s observations of the selected tracks, first refusing those
         far off their triangulated point when ``pose`` (the prediction) is given; returns
         the tracks that ended."""
-        selected = self.tracks.select(frame, self.max_features)
         uv = self.smart.pixels(frame.xy)
+        selected = self.tracks.select(frame, self.max_features,
+                                      self._distinct(frame, uv, pose))
         if pose is not None:
             self.gate_predicted(frame, uv, selected, pose)
         return self.tracks.observe_keyframe(k, frame, uv, selected)
+
+    def _distinct(self, frame: FeatureFrame, uv: np.ndarray,
+                  pose: gtsam.Pose3 | None) -> np.ndarray:
+        """The features to keep when two tracks report one spot (within
+        ``DUPLICATE_PX``): a tracker slid onto a feature another track already follows.
+        Of each such group the one kept is the track whose triangulated point the
+        predicted ``pose`` puts nearest (a track not yet triangulated counts as at the
+        gate), else the longest, as VINS-Mono's front-end keeps the longest-tracked of
+        features closer than its minimum distance. The same point under two ids would
+        count its measurements twice."""
+        n = len(frame)
+        keep = np.ones(n, dtype=bool)
+        if n < 2:
+            return keep
+        d2 = np.sum((uv[:, None, :] - uv[None, :, :]) ** 2, axis=2)
+        close = np.triu(d2 <= DUPLICATE_PX ** 2, 1)
+        if not close.any():
+            return keep
+        tracks = [self.tracks.tracks.get(int(t)) for t in frame.ids]
+        score = np.array([-float(len(t)) if t is not None else 0.0 for t in tracks])
+        if pose is not None:
+            gate = self.cfg["tracks.outlier_gate_sigma"]
+            rows = [i for i, t in enumerate(tracks) if t is not None and t.point_W is not None]
+            error = np.full(n, gate)
+            if rows:
+                R_WC, p_WC = self.smart.camera_poses([pose])
+                error[rows] = self.smart.whitened_errors(
+                    np.array([tracks[i].point_W for i in rows]),
+                    np.repeat(R_WC, len(rows), 0), np.repeat(p_WC, len(rows), 0), uv[rows])
+            score = error * 1e3 + score
+        for i, j in zip(*np.nonzero(close)):
+            if keep[i] and keep[j]:
+                keep[j if score[i] <= score[j] else i] = False
+        self.stats.features_duplicate += int(n - keep.sum())
+        return keep
 
     @staticmethod
     def record_slots(added: list[tuple[Track, int | None]], slots: list[int]) -> None:

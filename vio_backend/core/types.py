@@ -124,6 +124,7 @@ class EstimatorStats:
     zero_velocity_updates: int = 0
     tracks_restarted: int = 0
     tracks_cut: int = 0  # started over: no single observation explained their failure
+    features_duplicate: int = 0  # a second track on one spot in an image, left out
     tracks_to_landmarks: int = 0
     tracks_in_graph: int = 0
     # rows of a feature frame the core left out: another camera's, a repeated id, a

@@ -329,6 +329,8 @@ class NodeLogic:
             ("outliers_rejected", stats.outliers_rejected),
             # tracks started over because no single observation explained their failure
             ("tracks_cut", stats.tracks_cut),
+            # a second track on one spot of an image (a tracker slid onto a feature)
+            ("features_duplicate", stats.features_duplicate),
             ("zero_velocity_updates", stats.zero_velocity_updates),
             # the estimator's answer to IMU gaps: bridged (tracks kept) or restarted
             ("imu_gaps_bridged", stats.imu_gaps - stats.imu_gap_restarts),

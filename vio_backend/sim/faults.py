@@ -317,7 +317,9 @@ def _track_switches(stream: list[StreamMessage], params: dict[str, Any],
     """In every image, a fraction of the tracks jump onto the nearest other feature in the
     image and follow it from then on (a KLT tracker sliding onto the next corner): the
     track's id reports that point's measurement in every later image, and the track ends
-    when the point it follows leaves the view. The point keeps its own track too."""
+    when the point it follows leaves the view. The point keeps its own track too. The
+    follower reports it with ``noise_px`` (σ per axis) of its own: two trackers on one
+    corner settle close to each other, not on the same subpixel."""
     stream = list(stream)
     follows: dict[int, int] = {}   # switched track id -> id of the point it now reports
     ended: set[int] = set()
@@ -357,13 +359,23 @@ def _track_switches(stream: list[StreamMessage], params: dict[str, Any],
             switches += 1
         rows.sort(key=lambda r: (r[1], r[0]))
         take = np.array([j for _, j in rows], dtype=int)
+        follower = np.array([track != int(ids[j]) for track, j in rows])
+        noise = rng.normal(0.0, params["noise_px"], (int(follower.sum()), 2))
+        pixel = {_channel(msg, "u"): 0, _channel(msg, "v"): 1}
         channels = []
         for c, channel in enumerate(msg.channels):
             values = np.asarray(channel.values, dtype=float)[take]
             if c == index:
                 values = np.array([track for track, _ in rows], dtype=float)
+            elif c in pixel:
+                values[follower] += noise[:, pixel[c]]
             channels.append(replace(channel, values=np.asarray(values, dtype=np.float32)))
+        focal = ctx.camera.K[[0, 1], [0, 1]]
         points = [msg.points[j] for j in take]
+        for n, k in enumerate(np.flatnonzero(follower)):
+            p = points[k]
+            points[k] = replace(p, x=float(p.x + noise[n, 0] / focal[0]),
+                                y=float(p.y + noise[n, 1] / focal[1]))
         stream[i] = stream[i]._replace(msg=replace(msg, points=points, channels=channels))
         images += 1
     return stream, {"switches": switches, "images": images, "ended": len(ended)}
@@ -516,7 +528,7 @@ KINDS: dict[str, _Kind] = {
     "wrong-associations": _Kind({"fraction": 0.05, **_WINDOW}, (),
                                 "a fraction of each image's tracks swap ids in pairs",
                                 _wrong_associations),
-    "track-switches": _Kind({"fraction": 0.05, **_WINDOW}, (),
+    "track-switches": _Kind({"fraction": 0.05, "noise_px": 0.3, **_WINDOW}, (),
                             "a fraction of each image's tracks jump onto the nearest other "
                             "feature and follow it", _track_switches),
     "malformed": _Kind({"fraction": 0.05, **_WINDOW}, (),
