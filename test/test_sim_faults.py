@@ -254,7 +254,7 @@ def test_track_switches_follow_the_nearest_feature_until_it_leaves(stream):
             np.testing.assert_array_equal(xy, true[nearest])
             follows[track] = nearest
             new += 1
-        assert new == min(round(0.1 * len(b)), free)          # of those still free
+        assert new == min(math.floor(0.1 * len(b) + 0.5), free)  # of those still free
         switches += new
     assert switches == record["switches"] > 50 and len(ended) == record["ended"] > 0
     noisy, _ = inject(stream, "track-switches:fraction=0.1,noise_px=0.3")
@@ -267,6 +267,22 @@ def test_track_switches_follow_the_nearest_feature_until_it_leaves(stream):
     moved = np.concatenate(offsets)
     moved = moved[moved > 0]                                       # the followers
     assert len(moved) > 100 and 0.27 < np.sqrt(np.mean(moved ** 2) / 2) < 0.33
+
+
+def test_track_switches_without_follow_end_the_tracks(stream):
+    faulty, (record,) = inject(stream, "track-switches:fraction=0.1,follow=0")
+    ended: set[int] = set()
+    for before, after in zip(of_topic(stream, "/cam0/features"),
+                             of_topic(faulty, "/cam0/features")):
+        a, b = m.features_from_msg(before.msg).frame, m.features_from_msg(after.msg).frame
+        true = {int(t): xy for t, xy in zip(a.ids, a.xy)}
+        assert not ended & set(int(t) for t in b.ids)
+        for track, xy in zip(b.ids, b.xy):
+            np.testing.assert_array_equal(xy, true[int(track)])  # the others untouched
+        lost = set(true) - set(int(t) for t in b.ids) - ended
+        assert len(lost) == math.floor(0.1 * len(set(true) - ended) + 0.5)  # halves up
+        ended |= lost
+    assert len(ended) == record["switches"] == record["ended"] > 50
 
 
 def test_malformed_cycles_through_the_kinds(stream):

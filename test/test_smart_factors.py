@@ -250,12 +250,12 @@ def test_the_post_solve_gate_repairs_a_silenced_track(kind):
 
 
 @pytest.mark.parametrize("slid_first, with_pose", [(True, True), (False, True),
-                                                   (True, False)])
+                                                   (True, False), (False, False)])
 def test_two_tracks_on_one_spot_feed_one_factor(slid_first, with_pose):
     """A tracker that slid onto a feature another track follows reports that spot under
-    its own id. Only one of the two observations is kept: with the predicted pose, the
-    one whose triangulated point fits, whichever row comes first; without a prediction,
-    the longer track."""
+    its own id. Only one of the two observations is kept, whichever row comes first: with
+    the predicted pose, the one whose triangulated point fits; without one, the one that
+    moved less since the previous image (the other jumped)."""
     from vio_backend.core.track_factors import TrackFactors
     from vio_backend.core.types import EstimatorStats, FeatureFrame
 
@@ -263,23 +263,23 @@ def test_two_tracks_on_one_spot_feed_one_factor(slid_first, with_pose):
     factors = TrackFactors(CFG, stats)
     builder = factors.smart
     poses = _poses(5)
-    owner = _track(builder, poses[:4], POINT)
+    owner = _track(builder, poses, POINT)
     other_point = POINT + np.array([0.5, -0.4, 1.0])
-    slid = _track(builder, poses[:4], other_point)
-    slid.track_id = 2
-    if with_pose:
-        owner.point_W, slid.point_W = POINT, other_point
-    else:
-        del owner.keyframes[0], owner.xy[0], owner.uv[0]   # the slid track is longer
+    slid = _track(builder, poses, other_point)
+    owner.track_id = 2  # the smaller id slid: a tie would keep it
     for track in (owner, slid):
+        del track.keyframes[4], track.xy[4], track.uv[4]
+        track.point_W = (POINT if track is owner else other_point) if with_pose else None
         factors.tracks.tracks[track.track_id] = track
     spot = _track(builder, poses, POINT, [np.zeros(2)] * 4 + [np.array([0.3, -0.2])])
+    ids = np.array([2, 1])
+    previous = np.array([owner.xy[3], slid.xy[3]])
     xy = np.array([_track(builder, poses, POINT).xy[4], spot.xy[4]])
-    ids = np.array([1, 2])
     if slid_first:
-        xy, ids = xy[::-1].copy(), ids[::-1].copy()
+        ids, previous, xy = ids[::-1].copy(), previous[::-1].copy(), xy[::-1].copy()
+    factors.watch(FeatureFrame(9 * 10**8, ids, previous))
     frame = FeatureFrame(10**9, ids, xy)
+    factors.watch(frame)
     factors.observe(4, frame, pose=poses[4] if with_pose else None)
     assert stats.features_duplicate == 1
-    keeper, dropped = (owner, slid) if with_pose else (slid, owner)
-    assert keeper.keyframes[-1] == 4 and dropped.keyframes[-1] == 3
+    assert owner.keyframes[-1] == 4 and slid.keyframes[-1] == 3

@@ -219,6 +219,7 @@ class Estimator:
 
     def _process(self, frame: FeatureFrame) -> KeyframeOutput | None:
         self.rest.add_frame(frame)
+        self.vision.watch(frame)
         if self._last is None:
             return self._try_initialize(frame)
         if self.imu.spacing_at(frame.t_ns) > self.cfg["imu.max_gap_s"] * 1e9:

@@ -26,7 +26,8 @@ from .types import EstimatorStats, FeatureFrame
 # A new observation of a triangulated track is refused before the solve when it is this
 # many times beyond the gate: the IMU-predicted pose is less certain than a solved one.
 PREDICTION_GATE_FACTOR = 3.0
-# Two features of one image this close (ideal-pinhole pixels) are one spot under two ids.
+# Two features of one image this close (ideal-pinhole pixels) are one spot under two ids:
+# front-ends keep features 10-30 px apart, and two trackers on one corner settle closer.
 DUPLICATE_PX = 1.0
 
 
@@ -61,56 +62,69 @@ class TrackFactors:
         self.smart = SmartFactorBuilder(cfg)
         self.remove_next: list[int] = []  # factors the gates took out, removed next update
         self.max_features = cfg["tracks.max_features"]  # lowered by a host that lags
+        self._previous_uv: dict[int, np.ndarray] = {}  # each id's pixel in the last image
+        self._moved: dict[int, float] = {}  # each id's motion into the last image [px]
 
     def clear(self) -> None:
         """Forget every track (a new graph: their keyframes are gone)."""
         self.tracks.clear()
         self.remove_next = []
+        self._previous_uv, self._moved = {}, {}
 
     def observe(self, k: int, frame: FeatureFrame,
                 pose: gtsam.Pose3 | None = None) -> list[Track]:
         """Add keyframe ``k``'s observations of the selected tracks, first refusing those
         far off their triangulated point when ``pose`` (the prediction) is given; returns
-        the tracks that ended."""
+        the tracks that ended. Of two tracks on one spot only one is observed (see
+        ``_distinct``); the other ends here, and its id, if still reported later, starts
+        a new track: the old observations and the new ones are of two points."""
         uv = self.smart.pixels(frame.xy)
-        selected = self.tracks.select(frame, self.max_features,
-                                      self._distinct(frame, uv, pose))
+        keep = self._distinct(frame, uv, pose)
+        if not keep.all():
+            frame, uv = frame.subset(keep), uv[keep]
+        selected = self.tracks.select(frame, self.max_features)
         if pose is not None:
             self.gate_predicted(frame, uv, selected, pose)
         return self.tracks.observe_keyframe(k, frame, uv, selected)
 
+    def watch(self, frame: FeatureFrame) -> None:
+        """Every image: remember where each track was, and how far it moved since the
+        image before (what tells a tracker that jumped from one that followed)."""
+        ids = frame.ids.astype(np.int64).tolist()
+        uv = self.smart.pixels(frame.xy)
+        self._moved = {t: (float(np.linalg.norm(p - self._previous_uv[t]))
+                           if t in self._previous_uv else np.inf) for t, p in zip(ids, uv)}
+        self._previous_uv = dict(zip(ids, uv))
+
     def _distinct(self, frame: FeatureFrame, uv: np.ndarray,
                   pose: gtsam.Pose3 | None) -> np.ndarray:
         """The features to keep when two tracks report one spot (within
-        ``DUPLICATE_PX``): a tracker slid onto a feature another track already follows.
-        Of each such group the one kept is the track whose triangulated point the
-        predicted ``pose`` puts nearest (a track not yet triangulated counts as at the
-        gate), else the longest, as VINS-Mono's front-end keeps the longest-tracked of
-        features closer than its minimum distance. The same point under two ids would
-        count its measurements twice."""
+        ``DUPLICATE_PX``): a tracker slid onto a feature another track follows. Of each
+        such pair the one kept is the nearer to where it should be: for a triangulated
+        track, its point seen from the predicted ``pose``; otherwise where it was in the
+        previous image (a tracker that jumped moved more than one that followed). The same
+        point under two ids would count its measurements twice."""
         n = len(frame)
         keep = np.ones(n, dtype=bool)
         if n < 2:
             return keep
         d2 = np.sum((uv[:, None, :] - uv[None, :, :]) ** 2, axis=2)
-        close = np.triu(d2 <= DUPLICATE_PX ** 2, 1)
-        if not close.any():
+        close = np.argwhere(np.triu(d2 <= DUPLICATE_PX ** 2, 1))
+        if not len(close):
             return keep
-        tracks = [self.tracks.tracks.get(int(t)) for t in frame.ids]
-        score = np.array([-float(len(t)) if t is not None else 0.0 for t in tracks])
-        if pose is not None:
-            gate = self.cfg["tracks.outlier_gate_sigma"]
-            rows = [i for i, t in enumerate(tracks) if t is not None and t.point_W is not None]
-            error = np.full(n, gate)
-            if rows:
-                R_WC, p_WC = self.smart.camera_poses([pose])
-                error[rows] = self.smart.whitened_errors(
-                    np.array([tracks[i].point_W for i in rows]),
-                    np.repeat(R_WC, len(rows), 0), np.repeat(p_WC, len(rows), 0), uv[rows])
-            score = error * 1e3 + score
-        for i, j in zip(*np.nonzero(close)):
+        ids = frame.ids.astype(np.int64).tolist()
+        score = np.array([self._moved.get(t, np.inf) for t in ids])
+        tracks = [self.tracks.tracks.get(t) for t in ids]
+        rows = [i for i, t in enumerate(tracks) if t is not None and t.point_W is not None]
+        if pose is not None and rows:
+            R_WC, p_WC = self.smart.camera_poses([pose])
+            score[rows] = self.smart.whitened_errors(
+                np.array([tracks[i].point_W for i in rows]),
+                np.repeat(R_WC, len(rows), 0), np.repeat(p_WC, len(rows), 0),
+                uv[rows]) * self.cfg["camera.pixel_sigma"]
+        for i, j in close:
             if keep[i] and keep[j]:
-                keep[j if score[i] <= score[j] else i] = False
+                keep[j if (score[j], ids[j]) > (score[i], ids[i]) else i] = False
         self.stats.features_duplicate += int(n - keep.sum())
         return keep
 

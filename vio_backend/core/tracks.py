@@ -109,23 +109,20 @@ class TrackManager:
             del self.tracks[track.track_id]
         return ended
 
-    def select(self, frame: FeatureFrame, max_features: int,
-               allowed: np.ndarray | None = None) -> np.ndarray:
-        """Which features of a keyframe to use, at most ``max_features`` of them (and
-        only ``allowed`` ones, when given).
+    def select(self, frame: FeatureFrame, max_features: int) -> np.ndarray:
+        """Which features of a keyframe to use, at most ``max_features`` of them.
 
         Tracks already in the graph come first (they are the ones constraining the
         poses), then the longest tracks (most likely to gain parallax), then new ones.
         """
         n = len(frame)
-        allowed = np.ones(n, dtype=bool) if allowed is None else allowed
-        if int(allowed.sum()) <= max_features:
-            return allowed.copy()
-        score = np.where(allowed, 0.0, -np.inf)
+        if n <= max_features:
+            return np.ones(n, dtype=bool)
+        score = np.zeros(n)
         for i, tid in enumerate(frame.ids):
             track = self.tracks.get(int(tid))
             if track is not None:
-                score[i] += len(track) + (1e6 if track.in_graph else 0.0)
+                score[i] = len(track) + (1e6 if track.in_graph else 0.0)
         order = np.argsort(-score, kind="stable")
         chosen = np.zeros(n, dtype=bool)
         chosen[order[:max_features]] = True

@@ -67,6 +67,12 @@ class FeatureFrame:
         return (FeatureFrame(self.t_ns, ids[keep], xy[keep],
                              np.asarray(self.camera_ids)[keep]), len(self) - len(keep))
 
+    def subset(self, keep: np.ndarray) -> FeatureFrame:
+        """The rows where ``keep`` (a boolean mask) is true."""
+        return FeatureFrame(self.t_ns, np.asarray(self.ids)[keep],
+                            np.asarray(self.xy, dtype=float).reshape(len(self), 2)[keep],
+                            np.asarray(self.camera_ids)[keep])
+
 
 class TrackingState(str, Enum):
     """What the estimator is doing, as reported in diagnostics."""

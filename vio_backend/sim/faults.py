@@ -319,7 +319,9 @@ def _track_switches(stream: list[StreamMessage], params: dict[str, Any],
     track's id reports that point's measurement in every later image, and the track ends
     when the point it follows leaves the view. The point keeps its own track too. The
     follower reports it with ``noise_px`` (σ per axis) of its own: two trackers on one
-    corner settle close to each other, not on the same subpixel."""
+    corner settle close to each other, not on the same subpixel. With ``follow=0`` the
+    tracker loses the track instead, at the same rate: the track ends there (short
+    tracks), which is what a backend that cut every switch at once would have left."""
     stream = list(stream)
     follows: dict[int, int] = {}   # switched track id -> id of the point it now reports
     ended: set[int] = set()
@@ -354,9 +356,14 @@ def _track_switches(stream: list[StreamMessage], params: dict[str, Any],
             if len(others) == 0:
                 continue
             target = int(others[np.argmin(np.sum((xy[others] - xy[j]) ** 2, axis=1))])
-            follows[track] = int(ids[target])
-            rows[int(k)] = (track, target)
             switches += 1
+            if params["follow"]:
+                follows[track] = int(ids[target])
+                rows[int(k)] = (track, target)
+            else:
+                rows[int(k)] = (track, -1)
+                ended.add(track)
+        rows = [r for r in rows if r[1] >= 0]
         rows.sort(key=lambda r: (r[1], r[0]))
         take = np.array([j for _, j in rows], dtype=int)
         follower = np.array([track != int(ids[j]) for track, j in rows])
@@ -528,7 +535,7 @@ KINDS: dict[str, _Kind] = {
     "wrong-associations": _Kind({"fraction": 0.05, **_WINDOW}, (),
                                 "a fraction of each image's tracks swap ids in pairs",
                                 _wrong_associations),
-    "track-switches": _Kind({"fraction": 0.05, "noise_px": 0.3, **_WINDOW}, (),
+    "track-switches": _Kind({"fraction": 0.05, "noise_px": 0.3, "follow": 1.0, **_WINDOW}, (),
                             "a fraction of each image's tracks jump onto the nearest other "
                             "feature and follow it", _track_switches),
     "malformed": _Kind({"fraction": 0.05, **_WINDOW}, (),
