@@ -85,6 +85,7 @@ SOURCES = (SYNTHETIC, CUT)
 
 FAULTS = ("imu-nan", "feature-nan", "imu-duplicates", "imu-reorder", "imu-gap",
           "camera-blackout", "outliers", "wrong-associations", "outliers+wrong-associations",
+          "track-switches",
           "malformed", "time-jump", "imu-spike", "imu-spike-plausible", "truncate", "corrupt")
 FILE_FAULTS = ("truncate", "corrupt")
 DATA_FAULTS = tuple(f for f in FAULTS if f not in FILE_FAULTS)
@@ -110,6 +111,7 @@ def fault_args(fault: str, source: Source, seed: int) -> tuple[str, ...]:
         "outliers": (f"outliers:{window}",),
         "wrong-associations": (f"wrong-associations:{window}",),
         "outliers+wrong-associations": (f"outliers:{window}", f"wrong-associations:{window}"),
+        "track-switches": (f"track-switches:{window}",),
         "malformed": (f"malformed:{window}",),
         "time-jump": (f"time-jump:at={at}",),
         "imu-spike": (f"imu-spike:at={at}",),
@@ -513,7 +515,10 @@ def ate_bound(case: Case, clean_ate: float, record: dict[str, Any]) -> tuple[flo
       the clean ATE (median 1.13), 1 % gives 0.83-1.42x (median 1.19): the spread of
       discrete decisions (gates, track admission, relinearization) taken differently, the
       clean run near its low end. So 1.5x the clean run, just above that spread.
-    - outliers, wrong associations: gated: 1.5x (the work item).
+    - outliers, wrong associations, tracks that switch points: gated: 1.5x (the work
+      item). A switch also shortens the track it hits: with 5 % of the tracks per image
+      the tracker that loses them instead (``track-switches:follow=0``) costs 1.4-1.9x
+      on these sources, so the bound holds only where the cut tracks still suffice.
     - IMU gap of T s: the motion inside it is unknown. The estimator bridges it assuming
       at most imu.gap_acc_sigma of unknown acceleration, 0.5 σ T² of position: the clean
       error plus that one sigma.
@@ -522,7 +527,8 @@ def ate_bound(case: Case, clean_ate: float, record: dict[str, Any]) -> tuple[flo
     - IMU spike of T s: the samples are garbage, so at best it is a gap of T s.
     """
     fault = case.fault
-    if fault in ("outliers", "wrong-associations", "outliers+wrong-associations"):
+    if fault in ("outliers", "wrong-associations", "outliers+wrong-associations",
+                 "track-switches"):
         return 1.5 * clean_ate, "1.5x clean (gated)"
     if fault in ("imu-gap", "imu-spike", "imu-spike-plausible"):
         duration = record["interval_s"][1] - record["interval_s"][0]
@@ -635,6 +641,18 @@ def test_outliers_are_gated(matrix: Matrix, case: Case):
     run, clean = matrix.case(case)
     rejected = run.metrics["final_state"]["estimator"]["outliers_rejected"]
     assert rejected > clean.metrics["final_state"]["estimator"]["outliers_rejected"]
+
+
+@pytest.mark.parametrize("case", cases("switches", ("track-switches",)))
+def test_switched_tracks_are_left_out(matrix: Matrix, case: Case):
+    """A track that slid onto another's feature reports that spot twice: one of the two
+    is left out at every keyframe (the clean recordings have a few such pairs too)."""
+    run, clean = matrix.case(case)
+    left_out = run.metrics["final_state"]["estimator"]["features_duplicate"]
+    before = clean.metrics["final_state"]["estimator"]["features_duplicate"]
+    print(f"{case.key}: {left_out} duplicate features left out (clean {before}), "
+          f"{run.truth['faults'][0]['switches']} switches")
+    assert left_out > 10 * max(before, 1)
 
 
 @pytest.mark.parametrize("case", cases("malformed", ("malformed",)))
