@@ -209,11 +209,11 @@ def test_fixed_lag_accuracy_is_within_25_percent_of_isam2(fixed_lag_run):
     assert fixed < 0.05
 
 
-def _yaw_sd_ratio(overrides, duration=20.0):
+def _yaw_sd_ratio(overrides, duration=20.0, seed=3):
     """min / start of the published yaw σ on a run whose gauge prior leaves yaw at
     0.05 rad: no measurement observes yaw, so any decrease is spurious information."""
     cfg = Config({"init.yaw_position_sigma": 0.05, **overrides})
-    recording = synthetic_recording(cfg, TrackParams(), seed=3, duration_s=duration)
+    recording = synthetic_recording(cfg, TrackParams(), seed=seed, duration_s=duration)
     estimator = Estimator(cfg)
     outputs = feed.run(estimator, recording)
     assert estimator.stats.solver_failures == 0
@@ -223,7 +223,9 @@ def _yaw_sd_ratio(overrides, duration=20.0):
 
 
 def test_relinearizing_the_prior_creates_yaw_information_fej_does_not():
-    fej = _yaw_sd_ratio({"backend": "fixed_lag"})
+    # the default's leak varies from run to run (0.30-0.58 over seeds 1-4): the median
+    # of three seeds
+    fej = float(np.median([_yaw_sd_ratio({"backend": "fixed_lag"}, seed=s) for s in (1, 2, 3)]))
     ablation = _yaw_sd_ratio({"backend": "fixed_lag", "fixed_lag.fej": False})
     full = _yaw_sd_ratio({"backend": "isam2"})
     restart = _yaw_sd_ratio({"backend": "fixed_lag", "fixed_lag.edge_policy": "restart"})

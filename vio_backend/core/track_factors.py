@@ -28,7 +28,8 @@ from .types import EstimatorStats, FeatureFrame
 # 2 (8 σ at the default gate) rather than 3: outliers that get into a solve bend it until
 # the post-solve gate removes them (bundled cut, 10 % outliers, 4 seeds: 1.56x clean at
 # worst with 3, 1.43x with 2), and a 0.1-0.3 s IMU prediction is good to a few pixels
-# (V1_02, fast real-IMU flight: the same ATE).
+# (V1_02, fast real-IMU flight: the same ATE; the fixed-lag yaw ratio of test_fixed_lag,
+# seeds 1-4, 0.30-0.54 against 0.35-0.58, inside its run-to-run spread).
 PREDICTION_GATE_FACTOR = 2.0
 # Two features of one image this close (ideal-pinhole pixels) are one spot under two ids:
 # front-ends keep features 10-30 px apart, and two trackers on one corner settle closer.
