@@ -85,7 +85,7 @@ SOURCES = (SYNTHETIC, CUT)
 
 FAULTS = ("imu-nan", "feature-nan", "imu-duplicates", "imu-reorder", "imu-gap",
           "camera-blackout", "outliers", "wrong-associations", "outliers+wrong-associations",
-          "track-switches",
+          "track-switches", "frame-drop",
           "malformed", "time-jump", "imu-spike", "imu-spike-plausible", "truncate", "corrupt")
 FILE_FAULTS = ("truncate", "corrupt")
 DATA_FAULTS = tuple(f for f in FAULTS if f not in FILE_FAULTS)
@@ -112,6 +112,7 @@ def fault_args(fault: str, source: Source, seed: int) -> tuple[str, ...]:
         "wrong-associations": (f"wrong-associations:{window}",),
         "outliers+wrong-associations": (f"outliers:{window}", f"wrong-associations:{window}"),
         "track-switches": (f"track-switches:{window}",),
+        "frame-drop": (f"frame-drop:{window}",),
         "malformed": (f"malformed:{window}",),
         "time-jump": (f"time-jump:at={at}",),
         "imu-spike": (f"imu-spike:at={at}",),
@@ -508,7 +509,8 @@ ALMOST_CLEAN = 1.5  # see ate_bound
 def ate_bound(case: Case, clean_ate: float, record: dict[str, Any]) -> tuple[float, str]:
     """The ATE a faulty run may reach, and why.
 
-    - NaN/Inf, duplicates, reordering, malformed messages: the estimator must see almost
+    - NaN/Inf, duplicates, reordering, malformed messages, dropped images (10 %, the
+      keyframes then come from the next image): the estimator must see almost
       the clean input, and do as well as it does on any input that close. How well that
       is, is measured by benchmarks/sensitivity.py: dropping 0.2 % of the IMU samples of
       the bundled cut after 22 s (about 7 samples, placed by 10 seeds) gives 1.02-1.39x

@@ -208,6 +208,17 @@ def test_outliers_move_features_to_random_pixels_consistently(stream):
     assert moved == record["features"] == round(0.1 * total)
 
 
+def test_frame_drop_removes_a_fraction_of_the_images_only(stream):
+    faulty, (record,) = inject(stream, "frame-drop:fraction=0.1,start=1")
+    images, kept = of_topic(stream, "/cam0/features"), of_topic(faulty, "/cam0/features")
+    late = [item for item in images if seconds(item, stream) >= 1.0]
+    assert record["of"] == len(late) and record["messages"] == round(0.1 * len(late)) > 0
+    assert len(kept) == len(images) - record["messages"]
+    assert {id(i.msg) for i in images} >= {id(i.msg) for i in kept}
+    assert all(seconds(i, stream) >= 1.0 for i in images if i not in kept)
+    assert of_topic(faulty, "/imu0") == of_topic(stream, "/imu0")
+
+
 def test_wrong_associations_swap_ids_in_pairs(stream):
     faulty, (record,) = inject(stream, "wrong-associations:fraction=0.2")
     swapped = 0

@@ -259,6 +259,17 @@ def _drop_topic(topic: str) -> StreamFault:
     return drop
 
 
+def _frame_drop(stream: list[StreamMessage], params: dict[str, Any], ctx: FaultContext,
+                rng: np.random.Generator) -> tuple[list[StreamMessage], dict[str, Any]]:
+    """A random fraction of the feature messages never arrive (a front-end that skips
+    images under load, or a lossy link)."""
+    candidates = _indices(stream, TOPIC_FEATURES, _window(params, ctx))
+    chosen = set(rng.choice(candidates, _how_many(params["fraction"], len(candidates)),
+                            replace=False).tolist()) if candidates else set()
+    return [item for i, item in enumerate(stream) if i not in chosen], {
+        "messages": len(chosen), "of": len(candidates)}
+
+
 def _outliers(stream: list[StreamMessage], params: dict[str, Any], ctx: FaultContext,
               rng: np.random.Generator) -> tuple[list[StreamMessage], dict[str, Any]]:
     """A fraction of the valid features measured at a uniformly random pixel: the point
@@ -530,6 +541,8 @@ KINDS: dict[str, _Kind] = {
     "camera-blackout": _Kind({"start": None, "duration": None}, ("start", "duration"),
                              "no feature messages in [start, start+duration)",
                              _drop_topic(TOPIC_FEATURES)),
+    "frame-drop": _Kind({"fraction": 0.1, **_WINDOW}, (),
+                        "a fraction of the feature messages dropped", _frame_drop),
     "outliers": _Kind({"fraction": 0.1, **_WINDOW}, (),
                       "a fraction of the features measured at a random pixel", _outliers),
     "wrong-associations": _Kind({"fraction": 0.05, **_WINDOW}, (),
