@@ -283,3 +283,18 @@ def test_two_tracks_on_one_spot_feed_one_factor(slid_first, with_pose):
     factors.observe(4, frame, pose=poses[4] if with_pose else None)
     assert stats.features_duplicate == 1
     assert owner.keyframes[-1] == 4 and slid.keyframes[-1] == 3
+
+
+def test_close_pairs_are_those_of_the_brute_force_search():
+    from vio_backend.core.track_factors import _close_pairs
+
+    rng = np.random.default_rng(0)
+    found = 0
+    for _ in range(200):
+        n = int(rng.integers(0, 150))
+        uv = rng.random((n, 2)) * rng.choice([5.0, 50.0, 500.0])
+        d2 = np.sum((uv[:, None, :] - uv[None, :, :]) ** 2, axis=2)
+        expected = np.argwhere(np.triu(d2 <= 1.0, 1))
+        np.testing.assert_array_equal(_close_pairs(uv, 1.0), expected.reshape(-1, 2))
+        found += len(expected)
+    assert found > 1000

@@ -35,6 +35,8 @@ PREDICTION_GATE_FACTOR = 2.0
 # front-ends keep features 10-30 px apart, and two trackers on one corner settle closer.
 DUPLICATE_PX = 1.0
 
+_NO_IMAGE = (np.zeros(0, dtype=np.int64), np.zeros((0, 2)))
+
 
 @dataclass
 class TrackChanges:
@@ -67,14 +69,15 @@ class TrackFactors:
         self.smart = SmartFactorBuilder(cfg)
         self.remove_next: list[int] = []  # factors the gates took out, removed next update
         self.max_features = cfg["tracks.max_features"]  # lowered by a host that lags
-        self._previous_uv: dict[int, np.ndarray] = {}  # each id's pixel in the last image
-        self._moved: dict[int, float] = {}  # each id's motion into the last image [px]
+        # the last image watched: its ids and pixels, and each row's motion into it [px]
+        self._previous: tuple[np.ndarray, np.ndarray] = _NO_IMAGE
+        self._moved: tuple[int | None, np.ndarray] = (None, np.zeros(0))
 
     def clear(self) -> None:
         """Forget every track (a new graph: their keyframes are gone)."""
         self.tracks.clear()
         self.remove_next = []
-        self._previous_uv, self._moved = {}, {}
+        self._previous, self._moved = _NO_IMAGE, (None, np.zeros(0))
 
     def observe(self, k: int, frame: FeatureFrame,
                 pose: gtsam.Pose3 | None = None) -> list[Track]:
@@ -95,11 +98,18 @@ class TrackFactors:
     def watch(self, frame: FeatureFrame) -> None:
         """Every image: remember where each track was, and how far it moved since the
         image before (what tells a tracker that jumped from one that followed)."""
-        ids = frame.ids.astype(np.int64).tolist()
+        ids = np.asarray(frame.ids, dtype=np.int64)
         uv = self.smart.pixels(frame.xy)
-        self._moved = {t: (float(np.linalg.norm(p - self._previous_uv[t]))
-                           if t in self._previous_uv else np.inf) for t, p in zip(ids, uv)}
-        self._previous_uv = dict(zip(ids, uv))
+        moved = np.full(len(ids), np.inf)
+        before_ids, before_uv = self._previous
+        if len(before_ids) and len(ids):
+            order = np.argsort(before_ids)
+            at = order[np.minimum(np.searchsorted(before_ids, ids, sorter=order),
+                                  len(order) - 1)]
+            seen = before_ids[at] == ids
+            moved[seen] = np.linalg.norm(uv[seen] - before_uv[at[seen]], axis=1)
+        self._moved = (frame.t_ns, moved)
+        self._previous = (ids, uv)
 
     def _distinct(self, frame: FeatureFrame, uv: np.ndarray,
                   pose: gtsam.Pose3 | None) -> np.ndarray:
@@ -113,12 +123,13 @@ class TrackFactors:
         keep = np.ones(n, dtype=bool)
         if n < 2:
             return keep
-        d2 = np.sum((uv[:, None, :] - uv[None, :, :]) ** 2, axis=2)
-        close = np.argwhere(np.triu(d2 <= DUPLICATE_PX ** 2, 1))
+        close = _close_pairs(uv, DUPLICATE_PX)
         if not len(close):
             return keep
         ids = frame.ids.astype(np.int64).tolist()
-        score = np.array([self._moved.get(t, np.inf) for t in ids])
+        watched_ns, moved = self._moved
+        score = moved.copy() if watched_ns == frame.t_ns and len(moved) == n else np.full(
+            n, np.inf)
         tracks = [self.tracks.tracks.get(t) for t in ids]
         rows = [i for i, t in enumerate(tracks) if t is not None and t.point_W is not None]
         if pose is not None and rows:
@@ -398,6 +409,24 @@ class TrackFactors:
             self.remove_next.append(track.obs_slots.pop(kf))
             track.remove_observation(kf)
             self.stats.outliers_rejected += 1
+
+
+def _close_pairs(uv: np.ndarray, radius: float) -> np.ndarray:
+    """Row pairs (i < j, in row-major order) of the pixels ``uv`` at most ``radius``
+    apart: sorted along u, only neighbours within ``radius`` in u are compared (an image's
+    features are rarely that close, so this is about linear in their number)."""
+    n = len(uv)
+    order = np.argsort(uv[:, 0], kind="stable")
+    u = uv[order, 0]
+    span = np.searchsorted(u, u + radius, side="right") - np.arange(n) - 1
+    if n < 2 or span.max() <= 0:
+        return np.zeros((0, 2), dtype=int)
+    first = np.repeat(np.arange(n), span)
+    second = first + 1 + np.arange(len(first)) - np.repeat(np.cumsum(span) - span, span)
+    a, b = order[first], order[second]
+    near = np.sum((uv[a] - uv[b]) ** 2, axis=1) <= radius ** 2
+    pairs = np.sort(np.stack([a[near], b[near]], axis=1), axis=1)
+    return pairs[np.lexsort((pairs[:, 1], pairs[:, 0]))]
 
 
 def _pose_values(k: int, pose: gtsam.Pose3) -> gtsam.Values:
