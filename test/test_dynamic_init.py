@@ -117,12 +117,7 @@ def test_noisy_windows_initialize_within_what_the_marginal_allows(speed_scale, s
 
 
 @pytest.mark.parametrize("seed, tracks, outliers", [
-    pytest.param(1, 100, 0.1, marks=pytest.mark.xfail(
-        reason="accepted at 1.1 deg gravity and 11 % scale error (scale sigma 4.5 %): the "
-               "outliers that survive the RANSAC stages and the gate still bias it",
-        strict=False)),
-    (3, 100, 0.1),
-                                                    (2, 30, 0.0), (3, 30, 0.1)])
+    (1, 100, 0.1), (3, 100, 0.1), (2, 30, 0.0), (3, 30, 0.1)])
 def test_outliers_and_sparse_tracks_never_give_a_bad_start(seed, tracks, outliers):
     """10 % outliers, or 30 tracks per image: the RANSAC stages and the refusals hold. A
     window is either refused with a reason or accepted within the bounds above."""
