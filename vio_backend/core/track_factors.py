@@ -386,8 +386,8 @@ class TrackFactors:
         if track.in_graph:
             self.remove_next.append(track.slot)
             track.in_graph, track.slot = False, None
-        del track.keyframes[:-1], track.xy[:-1], track.uv[:-1]
-        track.factor, track.point_W, track.dirty = None, None, True
+        track.keep_newest(1)
+        track.point_W = None
         self.stats.tracks_cut += 1
 
     def _gate_landmark(self, track: Track, estimate: gtsam.Values, gate: float) -> None:

@@ -350,13 +350,10 @@ def _track_switches(stream: list[StreamMessage], params: dict[str, Any],
             if track in ended or track in follows:
                 continue
             rows.append((track, j))
-        for track, target in sorted(follows.items()):
-            if target in row_of:
-                rows.append((track, row_of[target]))
-            else:
-                ended.add(track)
-        for track in ended:
-            follows.pop(track, None)
+        for track in [t for t, target in follows.items() if target not in row_of]:
+            del follows[track]   # the point it followed left the view: the track ends
+            ended.add(track)
+        rows += [(track, row_of[target]) for track, target in sorted(follows.items())]
         free = [k for k, (track, j) in enumerate(rows)
                 if track not in follows and np.all(np.isfinite(xy[j]))]
         count = min(_how_many(params["fraction"], len(rows)), len(free))
