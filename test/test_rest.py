@@ -11,7 +11,8 @@ import pytest
 
 from vio_backend.core.camera import CameraModel
 from vio_backend.core.config import Config
-from vio_backend.core.rest import RestCheck, RestDetector
+from vio_backend.core.geometry import so3_exp, so3_exp_many
+from vio_backend.core.rest import RestCheck, RestDetector, _positions
 from vio_backend.core.types import FeatureFrame
 from vio_backend.sim.features import TrackParams, synthesize_tracks
 from vio_backend.sim.imu import ImuNoise, ImuSeries, synthesize_imu
@@ -164,3 +165,26 @@ def test_images_that_start_late_are_waited_for():
     check = detector.check(t, acc, gyro)
     assert not check.at_rest
     assert check.reason == "images do not cover the rest window yet"
+
+
+def test_track_positions_are_per_track_medians():
+    """The window's head and tail positions: each track's median over the frames, as
+    np.median of its own rows (odd and even counts, tracks seen in some frames only)."""
+    rng = np.random.default_rng(4)
+    frames = [FeatureFrame(i, ids, rng.normal(size=(len(ids), 2)))
+              for i, ids in enumerate(rng.choice(40, size=rng.integers(5, 30), replace=False)
+                                      for _ in range(6))]
+    got = _positions(frames)
+    ids = np.concatenate([f.ids for f in frames])
+    xy = np.concatenate([f.xy for f in frames])
+    assert set(got) == set(ids.tolist())
+    for i, position in got.items():
+        np.testing.assert_allclose(position, np.median(xy[ids == i], axis=0), atol=1e-15)
+
+
+def test_batched_rotation_vectors_match_one_at_a_time():
+    rng = np.random.default_rng(5)
+    w = rng.normal(size=(40, 3)) * rng.choice([1e-10, 1e-4, 1.0, 3.0], size=(40, 1))
+    batch = so3_exp_many(w)
+    for row, R in zip(w, batch):
+        np.testing.assert_allclose(R, so3_exp(row), atol=1e-14)

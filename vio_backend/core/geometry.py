@@ -25,6 +25,21 @@ def so3_exp(w: np.ndarray) -> np.ndarray:
             + (1.0 - np.cos(theta)) / theta**2 * W @ W)
 
 
+def so3_exp_many(w: np.ndarray) -> np.ndarray:
+    """Rotation matrices (n, 3, 3) of the rotation vectors w (n, 3), as ``so3_exp`` of
+    each row: the gyro's increments over a window in one batch."""
+    w = np.asarray(w, dtype=float).reshape(-1, 3)
+    theta = np.linalg.norm(w, axis=1)
+    small = theta < 1e-8
+    safe = np.where(small, 1.0, theta)
+    a = np.where(small, 1.0, np.sin(safe) / safe)
+    b = np.where(small, 0.5, (1.0 - np.cos(safe)) / safe**2)
+    W = np.zeros((len(w), 3, 3))
+    W[:, 0, 1], W[:, 0, 2], W[:, 1, 2] = -w[:, 2], w[:, 1], -w[:, 0]
+    W[:, 1, 0], W[:, 2, 0], W[:, 2, 1] = w[:, 2], -w[:, 1], w[:, 0]
+    return np.eye(3) + a[:, None, None] * W + b[:, None, None] * (W @ W)
+
+
 def so3_log(R: np.ndarray) -> np.ndarray:
     """Rotation vector of R (inverse of so3_exp), robust near 0 and pi."""
     q = rot_to_quat(R)  # x y z w, w >= 0

@@ -24,7 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .config import Config
-from .geometry import so3_exp
+from .geometry import so3_exp, so3_exp_many
 from .types import FeatureFrame
 
 # A frame with fewer features than this says nothing about the scene (a blank image).
@@ -108,11 +108,11 @@ class RestDetector:
         if not frames:
             return frames
         # R_B0_Bk at every sample, from the products of the rate over each interval
-        dt = np.diff(t_ns) * 1e-9
+        steps = so3_exp_many(rate[:-1] * (np.diff(t_ns) * 1e-9)[:, None])
         R = np.empty((len(t_ns), 3, 3))
         R[0] = np.eye(3)
         for k in range(1, len(t_ns)):
-            R[k] = R[k - 1] @ so3_exp(rate[k - 1] * dt[k - 1])
+            R[k] = R[k - 1] @ steps[k - 1]
         R_end = R[-1]
         out = []
         for f in frames:
@@ -175,11 +175,15 @@ def _positions(frames: list[FeatureFrame]) -> dict[int, np.ndarray] | None:
         return None
     ids = np.concatenate([np.asarray(f.ids, dtype=np.int64) for f in frames])
     xy = np.concatenate([np.asarray(f.xy, dtype=float).reshape(-1, 2) for f in frames])
-    order = np.argsort(ids, kind="stable")
-    ids, xy = ids[order], xy[order]
-    unique, starts = np.unique(ids, return_index=True)
-    groups = np.split(xy, starts[1:])
-    return {int(i): np.median(g, axis=0) for i, g in zip(unique, groups)}
+    unique, counts = np.unique(ids, return_counts=True)
+    starts = np.cumsum(counts) - counts  # of each id's run, once sorted by id
+    # each coordinate sorted within its id: the median is the middle (or the mean of the
+    # two middle) of each run, as np.median of the group
+    median = np.empty((len(unique), 2))
+    for c in range(2):
+        ordered = xy[np.lexsort((xy[:, c], ids)), c]
+        median[:, c] = 0.5 * (ordered[starts + (counts - 1) // 2] + ordered[starts + counts // 2])
+    return dict(zip(unique.tolist(), median))
 
 
 def gravity_aligned_rotation(mean_acc: np.ndarray) -> np.ndarray:

@@ -331,9 +331,7 @@ class TrackFactors:
         """
         gate = self.cfg["tracks.outlier_gate_sigma"]
         estimate = backend.estimate
-        for track in tracks:
-            if track.landmark is not None:
-                self._gate_landmark(track, estimate, gate)
+        self._gate_landmarks([t for t in tracks if t.landmark is not None], estimate, gate)
         smart = [t for t in tracks if t.landmark is None]
         if not smart:
             return
@@ -390,26 +388,37 @@ class TrackFactors:
         track.point_W = None
         self.stats.tracks_cut += 1
 
-    def _gate_landmark(self, track: Track, estimate: gtsam.Values, gate: float) -> None:
-        """The same gate for a landmark track: its worst observation still in the window
-        loses its projection factor at the next update."""
-        if not estimate.exists(track.landmark):
+    def _gate_landmarks(self, tracks: list[Track], estimate: gtsam.Values,
+                        gate: float) -> None:
+        """The same gate for landmark tracks: each one's worst observation still in the
+        window loses its projection factor at the next update. All observations are
+        checked in one batch (a dozen landmarks each keyframe, one camera per keyframe)."""
+        checked = []  # (track, indices of its observations still in the window)
+        for track in tracks:
+            if estimate.exists(track.landmark):
+                track.point_W = np.asarray(estimate.atPoint3(track.landmark))
+                rows = [i for i, kf in enumerate(track.keyframes) if kf in track.obs_slots]
+                if rows:
+                    checked.append((track, rows))
+        if not checked:
             return
-        track.point_W = np.asarray(estimate.atPoint3(track.landmark))
-        live = [i for i, kf in enumerate(track.keyframes) if kf in track.obs_slots]
-        if not live:
-            return
-        R_WC, p_WC = self.smart.camera_poses([estimate.atPose3(X(track.keyframes[i]))
-                                              for i in live])
-        errors = self.smart.whitened_errors(track.point_W, R_WC, p_WC,
-                                            np.asarray([track.uv[i] for i in live]))
-        worst = int(np.argmax(errors))
-        if errors[worst] > gate:
-            kf = track.keyframes[live[worst]]
-            self.remove_next.append(track.obs_slots.pop(kf))
-            track.remove_observation(kf)
-            self.stats.outliers_rejected += 1
-
+        kfs = [t.keyframes[i] for t, rows in checked for i in rows]
+        cameras = self.smart.cameras(estimate, kfs)
+        R_WC = np.array([cameras[kf][0] for kf in kfs])
+        p_WC = np.array([cameras[kf][1] for kf in kfs])
+        points = np.repeat([t.point_W for t, _ in checked], [len(r) for _, r in checked], axis=0)
+        uv = np.array([t.uv[i] for t, rows in checked for i in rows])
+        errors = self.smart.whitened_errors(points, R_WC, p_WC, uv)
+        start = 0
+        for track, rows in checked:
+            mine = errors[start:start + len(rows)]
+            start += len(rows)
+            worst = int(np.argmax(mine))
+            if mine[worst] > gate:
+                kf = track.keyframes[rows[worst]]
+                self.remove_next.append(track.obs_slots.pop(kf))
+                track.remove_observation(kf)
+                self.stats.outliers_rejected += 1
 
 def _close_pairs(uv: np.ndarray, radius: float) -> np.ndarray:
     """Row pairs (i < j, in row-major order) of the pixels ``uv`` at most ``radius``
