@@ -103,6 +103,7 @@ vio_backend:
       fej: true
       fej_states: landmarks
       edge_policy: landmark
+      max_landmarks: 10000
       ablation_depth: 20
       max_iterations: 1
       relative_error_tol: 0.0001

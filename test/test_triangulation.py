@@ -8,6 +8,7 @@ from gtsam.symbol_shorthand import X
 from vio_backend.core.config import Config
 from vio_backend.core.smart_factors import SmartFactorBuilder, triangulation_angle_deg
 from vio_backend.core.tracks import Track
+from vio_backend.core.triangulation import VALID
 
 CFG = Config()
 STATUS = {gtsam.TriangulationResult.Status.VALID: "valid",
@@ -77,3 +78,36 @@ def test_many_tracks_at_once_equal_one_at_a_time():
         _, centers = builder.camera_poses([values.atPose3(X(kf)) for kf in track.keyframes])
         assert found.parallax_deg[i] == pytest.approx(
             triangulation_angle_deg(single.point_W, centers), abs=1e-6)
+
+
+def test_leave_one_out_matches_triangulating_each_subset():
+    """The batched leave-one-out names the observation a one-by-one search names: drop
+    each in turn, keep the drops that leave a valid track within the gate, take the one
+    with the smallest worst error."""
+    builder = SmartFactorBuilder(CFG)
+    rng = np.random.default_rng(6)
+    tracks, cameras = [], {}
+    for j in range(60):
+        track, original = _random_track(builder, rng)
+        values = gtsam.Values()
+        for kf in track.keyframes:
+            values.insert(X(100 * j + kf), original.atPose3(X(kf)))
+        track.keyframes = [100 * j + kf for kf in track.keyframes]
+        cameras.update(builder.cameras(values, track.keyframes))
+        tracks.append(track)
+    gate = 4.0
+    culprits = builder.culprits(tracks, cameras, gate)
+    named = 0
+    for track, culprit in zip(tracks, culprits):
+        expected, best = -1, np.inf
+        if len(track) >= 3:
+            for j in range(len(track)):
+                rest = Track(track.track_id, [kf for i, kf in enumerate(track.keyframes) if i != j],
+                             [], [uv for i, uv in enumerate(track.uv) if i != j])
+                found = builder.reprojections([rest], cameras, parallax=False)
+                worst = found.errors(0).max() if found.status[0] == VALID else np.inf
+                if worst <= gate and worst < best:
+                    expected, best = j, worst
+        assert culprit == expected
+        named += expected >= 0
+    assert named >= 5

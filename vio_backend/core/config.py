@@ -207,6 +207,9 @@ PARAMETERS: tuple[ParamSpec, ...] = (
        "to marginalization: 'landmark' turns it into an explicit landmark with projection "
        "factors (the track goes on); 'restart' folds it into the prior and restarts the "
        "track with new observations only.", choices=("landmark", "restart")),
+    _p("fixed_lag.max_landmarks", 10000, "With edge_policy 'landmark': at most this many "
+       "explicit landmarks in the window; further tracks leaving it are folded into the "
+       "prior and restart. Each landmark joins the prior's dense block.", min=0, max=100000),
     _p("fixed_lag.ablation_depth", 20, "With fixed_lag.fej false: how many of the latest "
        "marginalizations the relinearized prior is rebuilt from.", min=1, max=10000),
     _p("fixed_lag.max_iterations", 1, "Levenberg-Marquardt iterations per keyframe.", min=1,

@@ -86,12 +86,15 @@ class SmartFactorBuilder:
                             float(found.parallax_deg[0]), float(found.min_range_m[0]))
 
     def reprojections(self, tracks: list[Track],
-                      cameras: dict[int, tuple[np.ndarray, np.ndarray]]) -> Triangulated:
+                      cameras: dict[int, tuple[np.ndarray, np.ndarray]],
+                      parallax: bool = True) -> Triangulated:
         """Triangulate every track of ``tracks`` with the cameras of its keyframes
         (``cameras``: keyframe -> camera rotation and position in the world), as the smart
-        factors would, and whiten each observation's residual at its track's point."""
+        factors would, and whiten each observation's residual at its track's point
+        (``parallax``: with the triangulation angles)."""
         return triangulate(_observations(tracks, cameras), self.K_mat, self.sigma,
-                           self.rank_tolerance, self.max_distance_m, self.max_error_px)
+                           self.rank_tolerance, self.max_distance_m, self.max_error_px,
+                           parallax)
 
     def culprits(self, tracks: list[Track], cameras: dict[int, tuple[np.ndarray, np.ndarray]],
                  gate: float) -> np.ndarray:

@@ -196,6 +196,7 @@ class TrackFactors:
                 if not track.ended and len(track) >= self.cfg["tracks.min_observations"]:
                     candidates.append(track)
         joining = self._ready_to_join(backend, candidates, k, predicted)
+        promoted = self._to_promote(backend, tracks, leaving)
         for track in tracks:
             if track.landmark is not None:
                 if track.keyframes and track.keyframes[-1] == k and k not in track.obs_slots:
@@ -203,7 +204,7 @@ class TrackFactors:
                     added.append((track, k))
                     stamps[track.landmark] = t_ns * 1e-9
             elif track.in_graph:
-                if leaving and track.point_W is not None and leaving & set(track.keyframes):
+                if id(track) in promoted:
                     remove.append(track.slot)
                     added += self._to_landmark(track, factors, values, stamps, t_ns)
                 elif track.dirty and in_place and track.factor is not None:
@@ -222,6 +223,23 @@ class TrackFactors:
             elif id(track) in joining:
                 self._add_smart(track, factors, added)
         return TrackChanges(remove, added, grown)
+
+    def _to_promote(self, backend: Any, tracks: list[Track], leaving: set[int]) -> set[int]:
+        """The ids of the smart tracks that become landmarks in this update: those about to
+        lose a keyframe to marginalization, with a point, still observed (a track that
+        ended has no later observation to link, so folding it into the prior loses
+        nothing), the longest first, while the window holds fewer than
+        ``fixed_lag.max_landmarks``. The others are folded into the prior and restart.
+        Every landmark joins the prior's separator, and the window's system grows dense
+        in them: the bound is what keeps a keyframe's cost bounded on long tracks."""
+        if not leaving:
+            return set()
+        due = [t for t in tracks if t.in_graph and t.landmark is None
+               and t.point_W is not None and leaving & set(t.keyframes)]
+        held = sum(1 for key in backend.window_keys if gtsam.Symbol(key).chr() == ord("l"))
+        room = max(self.cfg["fixed_lag.max_landmarks"] - held, 0)
+        due.sort(key=len, reverse=True)
+        return {id(t) for t in due[:room]}
 
     def _add_smart(self, track: Track, factors: gtsam.NonlinearFactorGraph,
                    added: list[tuple[Track, int | None]]) -> None:
@@ -336,7 +354,7 @@ class TrackFactors:
         if not smart:
             return
         cameras = self.smart.cameras(estimate, {kf for t in smart for kf in t.keyframes})
-        found = self.smart.reprojections(smart, cameras)
+        found = self.smart.reprojections(smart, cameras, parallax=False)
         self._repair(smart, found.status, cameras, gate)
         for i, track in enumerate(smart):
             if found.status[i] != VALID:

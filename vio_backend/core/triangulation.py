@@ -80,8 +80,11 @@ def whitened_errors(K: np.ndarray, sigma: float, R_WC: np.ndarray, p_WC: np.ndar
 
 
 def triangulate(obs: Observations, K: np.ndarray, sigma: float, rank_tolerance: float,
-                max_distance_m: float, max_error_px: float) -> Triangulated:
-    """Triangulate every track of ``obs`` (see the module docstring for the checks)."""
+                max_distance_m: float, max_error_px: float,
+                parallax: bool = True) -> Triangulated:
+    """Triangulate every track of ``obs`` (see the module docstring for the checks).
+    ``parallax``: also each track's triangulation angle (NaN without it; only the join
+    check needs it, and over long tracks it is the costliest part)."""
     n, m = obs.num_tracks, len(obs.uv)
     starts = np.asarray(obs.starts)
     if n == 0 or m == 0:
@@ -128,8 +131,9 @@ def triangulate(obs: Observations, K: np.ndarray, sigma: float, rank_tolerance: 
     min_range = np.zeros(n)
     min_range[nonempty] = np.minimum.reduceat(distance, first)
     whitened = np.where(depth > MIN_DEPTH_M, pixel_error / sigma, np.inf)
-    return Triangulated(status, points, _max_ray_angles_deg(obs.p_WC, point_of, starts),
-                        min_range, whitened, starts)
+    angles = (_max_ray_angles_deg(obs.p_WC, point_of, starts) if parallax
+              else np.full(n, np.nan))
+    return Triangulated(status, points, angles, min_range, whitened, starts)
 
 
 def leave_one_out(obs: Observations, K: np.ndarray, sigma: float, rank_tolerance: float,
@@ -148,17 +152,18 @@ def leave_one_out(obs: Observations, K: np.ndarray, sigma: float, rank_tolerance
     tried = np.flatnonzero(lengths >= 3)
     if len(tried) == 0:
         return culprit
-    rows, sub_lengths, dropped = [], [], []
-    for t in tried:
-        span = np.arange(obs.starts[t], obs.starts[t + 1])
-        for j in range(len(span)):
-            rows.append(np.delete(span, j))
-            sub_lengths.append(len(span) - 1)
-            dropped.append(j)
-    index = np.concatenate(rows)
+    # one sub-track per (track, dropped observation j): the track's rows but row j
+    size = lengths[tried]
+    dropped = np.arange(size.sum()) - np.repeat(np.cumsum(size) - size, size)
+    sub_lengths = np.repeat(size - 1, size)
+    begin = np.repeat(obs.starts[:-1][tried], size)
+    within = np.arange(sub_lengths.sum()) - np.repeat(np.cumsum(sub_lengths) - sub_lengths,
+                                                      sub_lengths)
+    skip = np.repeat(dropped, sub_lengths)
+    index = np.repeat(begin, sub_lengths) + within + (within >= skip)
     starts = np.concatenate([[0], np.cumsum(sub_lengths)]).astype(int)
     found = triangulate(Observations(obs.R_WC[index], obs.p_WC[index], obs.uv[index], starts),
-                        K, sigma, rank_tolerance, max_distance_m, max_error_px)
+                        K, sigma, rank_tolerance, max_distance_m, max_error_px, parallax=False)
     worst = np.full(len(sub_lengths), np.inf)
     ok = found.status == VALID
     worst[ok] = np.maximum.reduceat(found.whitened, starts[:-1])[ok]
@@ -167,7 +172,7 @@ def leave_one_out(obs: Observations, K: np.ndarray, sigma: float, rank_tolerance
     for k, t in enumerate(tried):
         if best[k] <= gate:
             candidates = worst[first[k]:first[k] + lengths[t]]
-            culprit[t] = dropped[first[k] + int(np.argmin(candidates))]
+            culprit[t] = int(np.argmin(candidates))
     return culprit
 
 
