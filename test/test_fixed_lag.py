@@ -130,7 +130,8 @@ def _watched_run(cfg):
 
     def watching_restart(backend, touched):
         folded = backend.folded_slots
-        for track in [*estimator.vision.tracks.tracks.values(), *touched]:
+        for track in [*estimator.vision.tracks.tracks.values(), *estimator.vision.ended,
+                      *touched]:
             if track.landmark is not None:
                 seen_in_prior.update((track.track_id, kf) for kf, slot in track.obs_slots.items()
                                      if slot in folded)
@@ -163,6 +164,37 @@ def test_no_observation_is_counted_twice_with_landmarks(fixed_lag_run):
     assert estimator.stats.tracks_to_landmarks > 50
     assert len(seen_in_prior) > 500
     assert violations == []
+
+
+def test_the_prior_holds_no_young_pose(monkeypatch):
+    """With the landmark edge policy no smart factor is folded into the prior (tracks that
+    ended become landmarks too; one that cannot loses its leaving observations), so the
+    only pose in the prior is the one after the keyframe that left: FEJ never holds a
+    pose at an estimate only a few keyframes old."""
+    cfg = Config({"backend": "fixed_lag", "fixed_lag.fej_states": "all"})
+    recording = synthetic_recording(cfg, TrackParams(), seed=2, duration_s=20.0)
+    update = FixedLagBackend.update
+    held = []
+
+    def spy(self, *args, **kwargs):
+        slots = update(self, *args, **kwargs)
+        poses = {gtsam.Symbol(key).index() for f in self.prior_factors().values()
+                 for key in f.keys() if gtsam.Symbol(key).chr() == ord("x")}
+        frozen = {gtsam.Symbol(key).index() for key in self._fixed
+                  if gtsam.Symbol(key).chr() == ord("x")}
+        window = [gtsam.Symbol(key).index() for key in self.window_keys
+                  if gtsam.Symbol(key).chr() == ord("x")]
+        held.append((poses, frozen, min(window)))
+        return slots
+
+    monkeypatch.setattr(FixedLagBackend, "update", spy)
+    estimator = Estimator(cfg)
+    feed.run(estimator, recording)
+    marginalized = [(poses, frozen, oldest) for poses, frozen, oldest in held if poses]
+    assert len(marginalized) > 50
+    assert estimator.stats.tracks_to_landmarks > 50
+    for poses, frozen, oldest in marginalized:
+        assert poses == {oldest} and frozen == {oldest}
 
 
 def test_no_observation_is_counted_twice_with_restarts():

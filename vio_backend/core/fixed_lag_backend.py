@@ -187,6 +187,10 @@ class FixedLagBackend:
     def window_keys(self) -> list[int]:
         return list(self._timestamps)
 
+    def timestamp(self, key: int) -> float:
+        """The stamp [s] of a key in the window."""
+        return self._timestamps[key]
+
     def prior_factors(self) -> dict[int, gtsam.LinearContainerFactor]:
         """The marginalization prior(s) in the window, by slot."""
         return {slot: f for slot, f in self._factors.items()

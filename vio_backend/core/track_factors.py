@@ -68,6 +68,9 @@ class TrackFactors:
         self.tracks = TrackManager(cfg["tracks.max_observations"])
         self.smart = SmartFactorBuilder(cfg)
         self.remove_next: list[int] = []  # factors the gates took out, removed next update
+        # tracks that ended with factors still in the window: a smart one still becomes a
+        # landmark before its oldest keyframe leaves (see ``_to_promote``)
+        self.ended: list[Track] = []
         self.max_features = cfg["tracks.max_features"]  # lowered by a host that lags
         # the last image watched: its ids and pixels, and each row's motion into it [px]
         self._previous: tuple[np.ndarray, np.ndarray] = _NO_IMAGE
@@ -77,6 +80,7 @@ class TrackFactors:
         """Forget every track (a new graph: their keyframes are gone)."""
         self.tracks.clear()
         self.remove_next = []
+        self.ended = []
         self._previous, self._moved = _NO_IMAGE, (None, np.zeros(0))
 
     def observe(self, k: int, frame: FeatureFrame,
@@ -179,7 +183,8 @@ class TrackFactors:
         ``_ready_to_join``. In a fixed-lag window with the 'landmark' edge policy, a smart
         track about to lose its oldest keyframe to marginalization becomes an explicit
         landmark first (see ``_to_landmark``); a landmark track then gets one projection
-        factor per new observation. A track that ended keeps its factors.
+        factor per new observation. A track that ended keeps its factors, and is still
+        turned into a landmark while its smart factor is in the window.
         """
         in_window = _window_keyframes(backend, k)
         leaving = self._leaving_keyframes(backend, t_ns)
@@ -187,12 +192,17 @@ class TrackFactors:
         remove = list(self.remove_next)
         added: list[tuple[Track, int | None]] = []
         grown: list[tuple[Track, list[int]]] = []
-        tracks = [t for t in ended if t.in_graph] + list(self.tracks.tracks.values())
+        self.ended = [t for t in self.ended if t.in_graph or t.landmark is not None]
+        self.ended += [t for t in ended if t.in_graph]
+        tracks = self.ended + list(self.tracks.tracks.values())
+        # a track joins without the observations of keyframes leaving in this update: a
+        # smart factor folded into the prior would put all its poses there (see _to_promote)
+        staying = None if in_window is None else in_window - leaving
         candidates = []
         for track in tracks:
             if track.landmark is None and not track.in_graph:
-                if in_window is not None:
-                    track.keep_keyframes(in_window)
+                if staying is not None:
+                    track.keep_keyframes(staying)
                 if not track.ended and len(track) >= self.cfg["tracks.min_observations"]:
                     candidates.append(track)
         joining = self._ready_to_join(backend, candidates, k, predicted)
@@ -206,7 +216,16 @@ class TrackFactors:
             elif track.in_graph:
                 if id(track) in promoted:
                     remove.append(track.slot)
-                    added += self._to_landmark(track, factors, values, stamps, t_ns)
+                    newest = track.keyframes[-1]
+                    stamp = t_ns * 1e-9 if newest == k else backend.timestamp(X(newest))
+                    added += self._to_landmark(track, factors, values, stamps, stamp)
+                elif leaving & set(track.keyframes):  # no landmark: it loses those instead
+                    track.forget(leaving)
+                    remove.append(track.slot)
+                    if len(track) >= 2:
+                        self._add_smart(track, factors, added)
+                    else:
+                        track.in_graph, track.slot = False, None
                 elif track.dirty and in_place and track.factor is not None:
                     keys = [X(kf) for kf in track.keyframes[track.factor_len:]]
                     for kf, uv in zip(track.keyframes[track.factor_len:],
@@ -226,12 +245,15 @@ class TrackFactors:
 
     def _to_promote(self, backend: Any, tracks: list[Track], leaving: set[int]) -> set[int]:
         """The ids of the smart tracks that become landmarks in this update: those about to
-        lose a keyframe to marginalization, with a point, still observed (a track that
-        ended has no later observation to link, so folding it into the prior loses
-        nothing), the longest first, while the window holds fewer than
-        ``fixed_lag.max_landmarks``. The others are folded into the prior and restart.
-        Every landmark joins the prior's separator, and the window's system grows dense
-        in them: the bound is what keeps a keyframe's cost bounded on long tracks."""
+        lose a keyframe to marginalization, with a point, the longest first, while the
+        window holds fewer than ``fixed_lag.max_landmarks``. The others lose the
+        observations of the leaving keyframes, so no smart factor is folded into the prior.
+
+        Tracks that ended are converted too: folding a smart factor puts every pose it
+        touches into the prior's separator, and FEJ then holds those poses, some only a
+        few keyframes old, at their first estimate in every factor; a landmark puts only
+        its point there. Every landmark joins the prior's dense block, though: the bound
+        keeps a keyframe's cost bounded on long tracks."""
         if not leaving:
             return set()
         due = [t for t in tracks if t.in_graph and t.landmark is None
@@ -250,16 +272,17 @@ class TrackFactors:
 
     def _to_landmark(self, track: Track, factors: gtsam.NonlinearFactorGraph,
                      values: gtsam.Values, stamps: dict[int, float],
-                     t_ns: int) -> list[tuple[Track, int | None]]:
+                     stamp_s: float) -> list[tuple[Track, int | None]]:
         """Replace a smart factor by an explicit landmark and one projection factor per
         observation, before its oldest keyframe is marginalized. The marginalization then
         keeps the landmark in the prior's separator, so later observations of the same
         point still link to the old ones; a smart factor would be folded with its point
         and the track would have to start again. The landmark's stamp is that of its
-        newest observation: it leaves the window with the last keyframe that saw it."""
+        newest observation (``stamp_s``): it leaves the window with the last keyframe that
+        saw it."""
         key = gtsam.symbol("l", track.track_id)
         values.insert(key, gtsam.Point3(*track.point_W))
-        stamps[key] = t_ns * 1e-9
+        stamps[key] = stamp_s
         track.landmark, track.slot, track.factor = key, None, None
         for i in range(len(track)):
             factors.add(self.smart.projection(track, i, key))
@@ -281,7 +304,8 @@ class TrackFactors:
         if folded is None:
             return
         estimate = backend.estimate
-        for track in {id(t): t for t in [*self.tracks.tracks.values(), *touched]}.values():
+        tracks = [*self.tracks.tracks.values(), *self.ended, *touched]
+        for track in {id(t): t for t in tracks}.values():
             if track.landmark is not None:
                 for kf in [kf for kf, slot in track.obs_slots.items() if slot in folded]:
                     del track.obs_slots[kf]  # that observation now lives in the prior

@@ -71,6 +71,14 @@ class Track:
             self.xy = [self.xy[i] for i in kept]
             self.uv = [self.uv[i] for i in kept]
 
+    def forget(self, keyframes: set[int]) -> None:
+        """Drop the observations of ``keyframes`` (leaving the window) from the track and
+        its factor, which must then be rebuilt."""
+        if any(kf in keyframes for kf in self.keyframes):
+            self.keep_keyframes({kf for kf in self.keyframes if kf not in keyframes})
+            self.dirty = True
+            self.factor = None
+
     def keep_newest(self, count: int) -> None:
         """Bound the track length: older observations are dropped from its factor."""
         if len(self.keyframes) > count:

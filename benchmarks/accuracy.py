@@ -1,0 +1,105 @@
+"""ATE of configuration variants against the default, on several inputs at once.
+
+    python benchmarks/accuracy.py [-o KEY=VALUE ...] ... [--seeds 6] [--duration 30]
+                                  [--euroc V1_02_medium ...] [--workers 2] [--json out.json]
+
+Each ``-o`` group is one variant (``-o fixed_lag.max_landmarks=30 -o backend=isam2`` is two
+variants; ``-o 'a=1,b=2'`` sets two parameters in one). Every variant runs on the same
+inputs as the default configuration:
+- seeded synthetic room flights (``--seeds``, ``--duration`` s each),
+- real-IMU EuRoC sequences from shared/data with synthesized tracks (``--euroc``),
+- the bundled bag.
+A change that only holds on one bag does not hold, so the figures are per input and the
+summary is the median and the worst of the per-input ratios variant / default.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import sys
+import tempfile
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+
+import yaml
+
+from vio_backend.core.config import Config, load_config
+from vio_backend.core.estimator import Estimator
+from vio_backend.eval.metrics import ate
+from vio_backend.replay import run_replay, trajectory_of
+from vio_backend.sim import feed
+from vio_backend.sim.bag_maker import euroc_recording, synthetic_recording
+from vio_backend.sim.features import TrackParams
+
+REPO = Path(__file__).resolve().parents[1]
+BUNDLED = REPO / "bags" / "mh01_features"
+EUROC = REPO.parent / "shared" / "data" / "euroc"
+
+
+def parse_variant(text: str) -> dict:
+    """'a=1,b=x' -> {'a': 1, 'b': 'x'} (values read as YAML scalars)."""
+    variant = {}
+    for item in text.split(","):
+        key, _, value = item.partition("=")
+        if not value:
+            raise SystemExit(f"-o {text!r}: expected KEY=VALUE")
+        variant[key.strip()] = yaml.safe_load(value)
+    return variant
+
+
+def run_one(job: tuple[str, str, dict, float]) -> float:
+    """ATE [m] of one input under one configuration (in a worker process)."""
+    kind, name, overrides, duration = job
+    if kind == "bag":
+        with tempfile.TemporaryDirectory() as out:
+            result = run_replay(name, out, load_config(None, overrides), stream=None)
+        return float(result.metrics["ate_rmse_m"])
+    cfg = Config(overrides)
+    if kind == "synthetic":
+        recording = synthetic_recording(cfg, TrackParams(), seed=int(name), duration_s=duration)
+    else:
+        recording = euroc_recording(EUROC / name, cfg, TrackParams(), seed=1)
+    outputs = feed.run(Estimator(cfg), recording)
+    return ate(trajectory_of(outputs), recording.groundtruth).rmse_m
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("-o", dest="variants", action="append", default=[],
+                        help="one variant: KEY=VALUE[,KEY=VALUE...]")
+    parser.add_argument("--seeds", type=int, default=6)
+    parser.add_argument("--duration", type=float, default=30.0)
+    parser.add_argument("--euroc", nargs="*", default=["V1_02_medium"])
+    parser.add_argument("--no-bag", action="store_true", help="skip the bundled bag")
+    parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--json")
+    args = parser.parse_args()
+    variants = [{}] + [parse_variant(v) for v in args.variants]
+    inputs = [("synthetic", str(s)) for s in range(1, args.seeds + 1)]
+    inputs += [("euroc", name) for name in args.euroc]
+    inputs += [] if args.no_bag else [("bag", str(BUNDLED))]
+    jobs = [(kind, name, variant, args.duration) for variant in variants for kind, name in inputs]
+    with ProcessPoolExecutor(args.workers) as pool:
+        results = list(pool.map(run_one, jobs))
+    table = [results[i * len(inputs):(i + 1) * len(inputs)] for i in range(len(variants))]
+    labels = ["default"] + args.variants
+    names = [name if kind != "bag" else "bundled bag" for kind, name in inputs]
+    print("| variant | " + " | ".join(f"{'seed ' if k == 'synthetic' else ''}{n}"
+                                      for (k, _), n in zip(inputs, names))
+          + " | median ratio | worst ratio |")
+    print("|---" * (len(inputs) + 3) + "|")
+    summary = []
+    for label, row in zip(labels, table):
+        ratios = [a / b for a, b in zip(row, table[0])]
+        summary.append({"variant": label, "ate_m": dict(zip(names, row)),
+                        "median_ratio": statistics.median(ratios), "worst_ratio": max(ratios)})
+        print(f"| {label} | " + " | ".join(f"{a:.4f}" for a in row)
+              + f" | {statistics.median(ratios):.3f} | {max(ratios):.3f} |")
+    if args.json:
+        Path(args.json).write_text(json.dumps(summary, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
