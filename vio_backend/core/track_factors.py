@@ -216,8 +216,11 @@ class TrackFactors:
             elif track.in_graph:
                 if id(track) in promoted:
                     remove.append(track.slot)
-                    newest = track.keyframes[-1]
-                    stamp = t_ns * 1e-9 if newest == k else backend.timestamp(X(newest))
+                    # a live track may be seen again (a dropped frame, a blackout's end),
+                    # so its landmark stays a lag long; an ended one leaves with its
+                    # newest keyframe
+                    stamp = (backend.timestamp(X(track.keyframes[-1])) if track.ended
+                             else t_ns * 1e-9)
                     added += self._to_landmark(track, factors, values, stamps, stamp)
                 elif leaving & set(track.keyframes):  # no landmark: it loses those instead
                     track.forget(leaving)
@@ -277,9 +280,8 @@ class TrackFactors:
         observation, before its oldest keyframe is marginalized. The marginalization then
         keeps the landmark in the prior's separator, so later observations of the same
         point still link to the old ones; a smart factor would be folded with its point
-        and the track would have to start again. The landmark's stamp is that of its
-        newest observation (``stamp_s``): it leaves the window with the last keyframe that
-        saw it."""
+        and the track would have to start again. ``stamp_s`` says when the landmark
+        leaves the window (see ``changes``)."""
         key = gtsam.symbol("l", track.track_id)
         values.insert(key, gtsam.Point3(*track.point_W))
         stamps[key] = stamp_s
