@@ -35,8 +35,9 @@ from vio_backend.sim.features import TrackParams
 
 CONFIGS = {
     "isam2": {"backend": "isam2"},
-    "fixed_lag (FEJ)": {"backend": "fixed_lag"},
-    "fixed_lag (FEJ, all states)": {"backend": "fixed_lag", "fixed_lag.fej_states": "all"},
+    "fixed_lag (FEJ, all states: the default)": {"backend": "fixed_lag"},
+    "fixed_lag (FEJ, landmarks only)": {"backend": "fixed_lag",
+                                        "fixed_lag.fej_states": "landmarks"},
     "fixed_lag (no FEJ)": {"backend": "fixed_lag", "fixed_lag.fej": False},
 }
 

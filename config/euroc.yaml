@@ -101,7 +101,7 @@ vio_backend:
       lag_s: 2.0
       lag_keyframes: 0
       fej: true
-      fej_states: landmarks
+      fej_states: all
       edge_policy: landmark
       max_landmarks: 10000
       ablation_depth: 20

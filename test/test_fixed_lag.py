@@ -88,7 +88,7 @@ def _pose_chain_backend(cfg, n=6):
 def test_prior_keeps_its_linearization_point_and_jacobian(fej, states):
     """Marginalize once, then pull the separator with new measurements: with FEJ the
     prior's x0 and Jacobian stay as they were (also when the separator's own
-    linearization point is frozen and carried along); the ablation relinearizes them."""
+    linearization point is frozen); the ablation relinearizes them."""
     cfg = Config({"backend": "fixed_lag", "fixed_lag.lag_s": 3.5, "fixed_lag.fej": fej,
                   "fixed_lag.fej_states": states})
     backend, noise = _pose_chain_backend(cfg, n=6)  # stamps 0..5: keys 0, 1 marginalized
@@ -255,21 +255,20 @@ def _yaw_sd_ratio(overrides, duration=20.0, seed=3):
 
 
 def test_relinearizing_the_prior_creates_yaw_information_fej_does_not():
-    # the default's leak varies from run to run (0.30-0.58 over seeds 1-4): the median
-    # of three seeds
-    fej = float(np.median([_yaw_sd_ratio({"backend": "fixed_lag"}, seed=s) for s in (1, 2, 3)]))
+    """The gauge test on the default settings: FEJ holds every state the prior touches,
+    and the yaw σ never shrinks, on several seeds. Relinearizing the poses (fej_states
+    landmarks) or the prior itself (the ablation) makes yaw look observed."""
+    defaults = [_yaw_sd_ratio({"backend": "fixed_lag"}, seed=s) for s in (1, 2, 3)]
+    poses_free = _yaw_sd_ratio({"backend": "fixed_lag", "fixed_lag.fej_states": "landmarks"})
     ablation = _yaw_sd_ratio({"backend": "fixed_lag", "fixed_lag.fej": False})
     full = _yaw_sd_ratio({"backend": "isam2"})
     restart = _yaw_sd_ratio({"backend": "fixed_lag", "fixed_lag.edge_policy": "restart"})
-    every_state = _yaw_sd_ratio({"backend": "fixed_lag", "fixed_lag.fej_states": "all"})
     assert full > 0.99  # full smoothing relinearizes everything at one point: consistent
+    assert min(defaults) > 0.99
     assert ablation < 0.2  # the relinearized prior: yaw looks observed
-    # the FEJ prior keeps most of the yaw uncertainty; relinearized poses next to frozen
-    # landmarks still leak some (README, known limitations); without landmarks far less
-    assert fej > 0.35 and fej > 3 * ablation
+    # relinearized poses next to frozen landmarks leak (0.27-0.52 over seeds 1-4)
+    assert poses_free < 0.7 and poses_free > 2 * ablation
     assert restart > 0.8
-    # every state the prior touches frozen (translation carried along): no leak at all
-    assert every_state > 0.99
 
 
 def test_growing_smart_factors_in_place_solves_exactly_as_rebuilding_them(monkeypatch):
@@ -295,3 +294,52 @@ def test_growing_smart_factors_in_place_solves_exactly_as_rebuilding_them(monkey
         assert np.allclose(a.estimate.p_WB, b.estimate.p_WB, atol=1e-7)
         assert np.allclose(a.estimate.pose_cov, b.estimate.pose_cov, rtol=1e-5, atol=1e-12)
     assert grown[-1].tracks_in_graph > 20
+
+
+def _world_yaw_direction(x0: gtsam.Values, keys: list[int]) -> np.ndarray:
+    """The tangent at ``x0`` of turning the whole world about gravity (z, through the
+    origin): ω = Rᵀ e_z and ρ = Rᵀ (e_z × p) for a pose ([ω; ρ], GTSAM's order),
+    e_z × v for a velocity, e_z × l for a landmark, nothing for a bias."""
+    e_z = np.array([0.0, 0.0, 1.0])
+    blocks = []
+    for key in keys:
+        kind = chr(gtsam.Symbol(key).chr())
+        if kind == "x":
+            pose = x0.atPose3(key)
+            R = pose.rotation().matrix()
+            blocks.append(np.r_[R.T @ e_z, R.T @ np.cross(e_z, pose.translation())])
+        elif kind == "v":
+            blocks.append(np.cross(e_z, x0.atVector(key)))
+        elif kind == "l":
+            blocks.append(np.cross(e_z, x0.atPoint3(key)))
+        else:
+            blocks.append(np.zeros(6))
+    return np.concatenate(blocks)
+
+
+@pytest.mark.parametrize("states, leaks", [("all", False), ("landmarks", True)])
+def test_the_prior_holds_no_yaw_information_of_its_own(states, leaks):
+    """No measurement observes yaw, so the marginalization prior's information along a
+    turn of the whole world about gravity can only be what the initial yaw prior put
+    there, 1/σ², however many keyframes it has absorbed, when every state it touches is
+    held at its first estimate: never more, to numerical precision. (A little less is
+    right: marginalizing through finite measurement information dilutes the initial
+    prior, 0.13 % after 68 marginalizations here.) Relinearized poses make it grow."""
+    sigma = 0.05
+    cfg = Config({"backend": "fixed_lag", "fixed_lag.fej_states": states,
+                  "init.yaw_position_sigma": sigma})
+    recording = synthetic_recording(cfg, TrackParams(), seed=1, duration_s=12.0)
+    estimator = Estimator(cfg)
+    feed.run(estimator, recording)
+    backend = estimator._backend
+    assert backend.marginalizations > 40
+    (slot, prior), = backend.prior_factors().items()
+    keys = list(prior.keys())
+    A = prior.factor().jacobian()[0]
+    d = _world_yaw_direction(backend.prior_points[slot], keys)
+    ratio = float(d @ A.T @ A @ d) * sigma**2
+    print(f"fej_states {states}: prior yaw information / initial {ratio:.5f}")
+    if leaks:
+        assert ratio > 1.5
+    else:
+        assert 0.99 < ratio < 1.0 + 1e-6

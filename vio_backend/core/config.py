@@ -197,19 +197,20 @@ PARAMETERS: tuple[ParamSpec, ...] = (
     _p("fixed_lag.fej", True, "First-estimates Jacobians: the marginalization prior keeps the "
        "Jacobian and point of its creation, and landmarks in it keep that point in every "
        "factor. false is an ablation that relinearizes the prior at the current estimate."),
-    _p("fixed_lag.fej_states", "landmarks", "With fixed_lag.fej: which states the prior touches "
+    _p("fixed_lag.fej_states", "all", "With fixed_lag.fej: which states the prior touches "
        "keep their first estimate as linearization point in every other factor. "
-       "'landmarks': only landmarks (poses and velocities relinearize, which leaks a little "
-       "yaw information); 'all': poses and velocities too, their points carried along "
-       "with the window's common translation (no leak; less accurate on the bundled bag).",
+       "'all': landmarks, poses and velocities (no spurious yaw information); "
+       "'landmarks': only landmarks (poses and velocities relinearize: the yaw σ shrinks "
+       "to 0.3-0.5 of its start; 0.045 instead of 0.048 m ATE on the bundled bag).",
        choices=("landmarks", "all")),
     _p("fixed_lag.edge_policy", "landmark", "A smart factor about to lose its oldest keyframe "
        "to marginalization: 'landmark' turns it into an explicit landmark with projection "
        "factors (the track goes on); 'restart' folds it into the prior and restarts the "
        "track with new observations only.", choices=("landmark", "restart")),
     _p("fixed_lag.max_landmarks", 10000, "With edge_policy 'landmark': at most this many "
-       "explicit landmarks in the window; further tracks leaving it are folded into the "
-       "prior and restart. Each landmark joins the prior's dense block.", min=0, max=100000),
+       "explicit landmarks in the window; further tracks lose the observations of the "
+       "keyframes leaving it. Each landmark joins the prior's dense block.", min=0,
+       max=100000),
     _p("fixed_lag.ablation_depth", 20, "With fixed_lag.fej false: how many of the latest "
        "marginalizations the relinearized prior is rebuilt from.", min=1, max=10000),
     _p("fixed_lag.max_iterations", 1, "Levenberg-Marquardt iterations per keyframe.", min=1,

@@ -15,10 +15,16 @@ stay without information, however the estimate moves later. Explicit landmarks t
 enter the prior also keep their first estimate as linearization point in every factor
 (their estimate moves as x0 ⊕ δ): relinearizing a point that a frozen prior ties to
 marginalized poses rotates it out of the prior's nullspace and makes yaw look observed.
-Poses and velocities relinearize by default, which still leaks a little yaw information
-(the gauge benchmark). ``fixed_lag.fej_states: all`` holds them too, carried along with the
-window's common translation (``_recenter``): no leak, but on the bundled EuRoC-based bag
-the ATE rises from 0.056 m to 0.075 m, so it is not the default.
+The poses and velocities the prior touches are held too (``fixed_lag.fej_states: all``, the
+default): every variable then has one linearization point in every factor, so the
+system keeps the nullspace of the unobservable directions and no yaw information comes
+from nowhere. ``fej_states: landmarks`` relinearizes them, which leaks yaw information
+(the gauge benchmark). No smart factor is ever folded into the prior (the estimator turns
+them into landmarks first), so the only pose held is the one after the keyframe that
+left, at an estimate already a lag old, and only until it leaves itself. Moving the held
+points along with the window's drift (a common translation) is not needed then, and it
+cost accuracy: moving a landmark's linearization point changes its Jacobians in every
+projection factor (bundled bag 0.048 m without, 0.058 m with).
 
 The ablation (``fixed_lag.fej: false``) relinearizes the prior: before every solve the
 nonlinear factors folded by the last ``fixed_lag.ablation_depth`` marginalizations are
@@ -49,9 +55,6 @@ LAMBDA_INITIAL = 1e2
 LAMBDA_FACTOR = 10.0
 LAMBDA_MAX = 1e7
 STATE_CHARS = (ord("x"), ord("v"), ord("b"))
-# With fixed_lag.fej_states 'all', frozen linearization points follow the window's common
-# translation once it exceeds this [m].
-RECENTER_M = 1e-3
 
 
 @dataclass
@@ -136,7 +139,6 @@ class FixedLagBackend:
             if not self.fej:
                 self._relinearize_prior()
             self._optimize()
-            self._recenter()
             self.folded_slots = set()
             self._marginalize_old()
             self._estimate = self._evaluation_point()
@@ -146,7 +148,6 @@ class FixedLagBackend:
         """Up to ``iterations`` more Levenberg-Marquardt steps on the window as it is."""
         with solver_errors():
             self._optimize(iterations)
-            self._recenter()
             self._estimate = self._evaluation_point()
 
     @property
@@ -271,40 +272,6 @@ class FixedLagBackend:
         held = _subset(self._theta, sorted(self._fixed))
         self._theta = candidate
         self._theta.update(held)
-
-    def _recenter(self) -> None:
-        """With every separator state frozen: move the frozen points by the mean translation
-        of the frozen poses away from them.
-
-        The window can shift by decimetres after its oldest keyframe entered the prior
-        (absolute position is only weakly held). A frozen point left behind makes the
-        other factors on it see a wrong relative position (IMU: p_j − p_i; projections:
-        l − p), and their rotation Jacobians with it; on the bundled bag that tripled the
-        ATE. A common translation is harmless to move: those factors' residuals and the
-        yaw directions of their nullspace do not depend on it. The prior keeps its own
-        point (it holds what little is known of absolute position). A common yaw is not
-        moved: that would turn the frozen points along the very direction FEJ protects.
-        """
-        if not self.fej_all:
-            return
-        poses = [k for k in self._fixed if gtsam.Symbol(k).chr() == ord("x")]
-        if not poses:
-            return
-        current = self._evaluation_point()
-        t = np.mean([current.atPose3(k).translation() - self._theta.atPose3(k).translation()
-                     for k in poses], axis=0)
-        if np.linalg.norm(t) < RECENTER_M:
-            return
-        for key in self._fixed:
-            if gtsam.Symbol(key).chr() == ord("x"):
-                x0 = self._theta.atPose3(key)
-                moved = gtsam.Pose3(x0.rotation(), x0.translation() + t)
-                self._theta.update(key, moved)
-                self._delta[key] = moved.localCoordinates(current.atPose3(key))
-            elif gtsam.Symbol(key).chr() == ord("l"):
-                moved = np.asarray(self._theta.atPoint3(key)) + t
-                self._theta.update(key, moved)
-                self._delta[key] = np.asarray(current.atPoint3(key)) - moved
 
     # ------------------------------------------------------------------ marginalization
     def _cutoff(self, t_new: float | None = None) -> float:
