@@ -1,20 +1,25 @@
 """ATE of configuration variants against the default, on several inputs at once.
 
     python benchmarks/accuracy.py [-o KEY=VALUE ...] ... [--seeds 6] [--duration 30]
-                                  [--euroc V1_02_medium ...] [--workers 2] [--json out.json]
+                                  [--euroc V1_02_medium ...] [--bag-copies 8] [--workers 2]
+                                  [--json out.json]
 
 Each ``-o`` group is one variant (``-o fixed_lag.max_landmarks=30 -o backend=isam2`` is two
 variants; ``-o 'a=1,b=2'`` sets two parameters in one). Every variant runs on the same
 inputs as the default configuration:
 - seeded synthetic room flights (``--seeds``, ``--duration`` s each),
 - real-IMU EuRoC sequences from shared/data with synthesized tracks (``--euroc``),
-- the bundled bag.
+- the bundled bag, and with ``--bag-copies N`` N copies of it, copy s with a few IMU
+  samples set to NaN after 22 s, placed by seed s: the bag's own run-to-run spread (the
+  estimator's discrete decisions move its ATE by several percent on such a change).
 A change that only holds on one bag does not hold, so the figures are per input and the
 summary is the median and the worst of the per-input ratios variant / default.
 """
 from __future__ import annotations
 
 import argparse
+import contextlib
+import io
 import json
 import statistics
 import sys
@@ -24,6 +29,7 @@ from pathlib import Path
 
 import yaml
 
+from vio_backend import cli
 from vio_backend.core.config import Config, load_config
 from vio_backend.core.estimator import Estimator
 from vio_backend.eval.metrics import ate
@@ -55,6 +61,18 @@ def run_one(job: tuple[str, str, dict, float]) -> float:
         with tempfile.TemporaryDirectory() as out:
             result = run_replay(name, out, load_config(None, overrides), stream=None)
         return float(result.metrics["ate_rmse_m"])
+    if kind == "bag-copy":
+        with tempfile.TemporaryDirectory() as tmp:
+            bag = Path(tmp) / "copy"
+            argv = ["simulate", str(bag), "--from-bag", str(BUNDLED), "--seed", name,
+                    "--fault", "imu-nan:start=22"]
+            with contextlib.redirect_stdout(io.StringIO()), \
+                    contextlib.redirect_stderr(io.StringIO()):
+                if cli.main(argv) != 0:
+                    raise SystemExit(f"simulate {' '.join(argv)} failed")
+            result = run_replay(bag, Path(tmp) / "out", load_config(None, overrides),
+                                stream=None)
+        return float(result.metrics["ate_rmse_m"])
     cfg = Config(overrides)
     if kind == "synthetic":
         recording = synthetic_recording(cfg, TrackParams(), seed=int(name), duration_s=duration)
@@ -72,6 +90,8 @@ def main() -> int:
     parser.add_argument("--duration", type=float, default=30.0)
     parser.add_argument("--euroc", nargs="*", default=["V1_02_medium"])
     parser.add_argument("--no-bag", action="store_true", help="skip the bundled bag")
+    parser.add_argument("--bag-copies", type=int, default=0,
+                        help="also this many seeded near-copies of the bundled bag")
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--json")
     args = parser.parse_args()
@@ -79,12 +99,14 @@ def main() -> int:
     inputs = [("synthetic", str(s)) for s in range(1, args.seeds + 1)]
     inputs += [("euroc", name) for name in args.euroc]
     inputs += [] if args.no_bag else [("bag", str(BUNDLED))]
+    inputs += [("bag-copy", str(s)) for s in range(1, args.bag_copies + 1)]
     jobs = [(kind, name, variant, args.duration) for variant in variants for kind, name in inputs]
     with ProcessPoolExecutor(args.workers) as pool:
         results = list(pool.map(run_one, jobs))
     table = [results[i * len(inputs):(i + 1) * len(inputs)] for i in range(len(variants))]
     labels = ["default"] + args.variants
-    names = [name if kind != "bag" else "bundled bag" for kind, name in inputs]
+    names = [{"bag": "bundled bag", "bag-copy": f"bag copy {name}"}.get(kind, name)
+             for kind, name in inputs]
     print("| variant | " + " | ".join(f"{'seed ' if k == 'synthetic' else ''}{n}"
                                       for (k, _), n in zip(inputs, names))
           + " | median ratio | worst ratio |")
@@ -96,6 +118,15 @@ def main() -> int:
                         "median_ratio": statistics.median(ratios), "worst_ratio": max(ratios)})
         print(f"| {label} | " + " | ".join(f"{a:.4f}" for a in row)
               + f" | {statistics.median(ratios):.3f} | {max(ratios):.3f} |")
+    copies = [i for i, (kind, _) in enumerate(inputs) if kind == "bag-copy"]
+    for label, row, entry in zip(labels, table, summary):
+        if copies and label != "default":
+            ratios = [row[i] / table[0][i] for i in copies]
+            entry["bag_copies_median_ratio"] = statistics.median(ratios)
+            print(f"{label}: over the {len(copies)} bag copies, median ratio "
+                  f"{statistics.median(ratios):.3f} ({min(ratios):.3f}-{max(ratios):.3f}), "
+                  f"median ATE {statistics.median(row[i] for i in copies):.4f} m against "
+                  f"{statistics.median(table[0][i] for i in copies):.4f} m")
     if args.json:
         Path(args.json).write_text(json.dumps(summary, indent=2))
     return 0
