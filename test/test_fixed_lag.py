@@ -1,5 +1,7 @@
 """The fixed-lag window: exact marginalization, a frozen first-estimate prior, nothing
 counted twice, the gauge left unobserved, consistency and accuracy against iSAM2."""
+import dataclasses
+
 import gtsam
 import numpy as np
 import pytest
@@ -9,6 +11,7 @@ from vio_backend.core.config import Config
 from vio_backend.core.covariance import pose_cov_gtsam_to_ros
 from vio_backend.core.estimator import Estimator
 from vio_backend.core.fixed_lag_backend import FixedLagBackend, schur_prior
+from vio_backend.core.track_factors import TrackFactors
 from vio_backend.eval.consistency import PublishedPose, pose_nees
 from vio_backend.eval.metrics import ate
 from vio_backend.replay import trajectory_of
@@ -343,3 +346,54 @@ def test_the_prior_holds_no_yaw_information_of_its_own(states, leaks):
         assert ratio > 1.5
     else:
         assert 0.99 < ratio < 1.0 + 1e-6
+
+
+def _links_across_blackout(seed: int, monkeypatch) -> list[int]:
+    """The tracks whose observation after a 1.2 s camera blackout (a 1 s lag) went to a
+    landmark that was there before, their previous observation from before the
+    blackout. In the first image after it every other track is 40 px off: refused by
+    the gate, but still reported, so those are seen again a keyframe later, once every
+    keyframe that saw them before has left."""
+    cfg = Config({"backend": "fixed_lag", "fixed_lag.lag_s": 1.0})
+    recording = synthetic_recording(cfg, TrackParams(), seed=seed, duration_s=20.0)
+    t0 = recording.imu_t_ns[0]
+    begin, end = t0 + 10_000_000_000, t0 + 11_200_000_000
+    frames = [f for f in recording.frames if not begin <= f.t_ns < end]
+    first = next(i for i, f in enumerate(frames) if f.t_ns >= end)
+    xy = frames[first].xy.copy()
+    xy[frames[first].ids % 2 == 0] += 40.0 / cfg.K[0, 0]
+    frames[first] = dataclasses.replace(frames[first], xy=xy)
+    recording = dataclasses.replace(recording, frames=frames)
+    changes = TrackFactors.changes
+    stamps: dict[int, int] = {}
+    links = []
+
+    def spy(self, backend, k, t_ns, *args, **kwargs):
+        stamps[k] = t_ns
+        held = {t.track_id for t in self.tracks.tracks.values() if t.landmark is not None}
+        out = changes(self, backend, k, t_ns, *args, **kwargs)
+        links.extend(track.track_id for track, kf in out.added
+                     if track.track_id in held and kf == k and t_ns >= end
+                     and stamps.get(track.keyframes[-2], 0) < begin)
+        return out
+
+    monkeypatch.setattr(TrackFactors, "changes", spy)
+    estimator = Estimator(cfg)
+    outputs = feed.run(estimator, recording)
+    assert estimator.stats.resets == 0 and any(o.estimate.t_ns >= end for o in outputs)
+    return sorted(set(links))
+
+
+def test_a_landmark_links_observations_across_a_camera_blackout(monkeypatch):
+    """A blackout longer than the window marginalizes every keyframe that saw a point; a
+    track that is still alive becomes a landmark that stays a lag long, so the point's
+    next observation links to the old ones, also when the first image after the blackout
+    had it refused (an ended track's landmark leaves with its newest keyframe instead;
+    with it, none of these tracks links)."""
+    refused = []
+    for seed in (2, 3, 4):
+        links = _links_across_blackout(seed, monkeypatch)
+        monkeypatch.undo()
+        print(f"seed {seed}: tracks linked across the blackout {links}")
+        refused += [tid for tid in links if tid % 2 == 0]
+    assert len(refused) >= 2
