@@ -224,11 +224,7 @@ class TrackFactors:
                     added += self._to_landmark(track, factors, values, stamps, stamp)
                 elif leaving & set(track.keyframes):  # no landmark: it loses those instead
                     track.forget(leaving)
-                    remove.append(track.slot)
-                    if len(track) >= 2:
-                        self._add_smart(track, factors, added)
-                    else:
-                        track.in_graph, track.slot = False, None
+                    self._rebuild(track, remove, factors, added)
                 elif track.dirty and in_place and track.factor is not None:
                     keys = [X(kf) for kf in track.keyframes[track.factor_len:]]
                     for kf, uv in zip(track.keyframes[track.factor_len:],
@@ -237,11 +233,7 @@ class TrackFactors:
                     track.factor_len, track.dirty = len(track), False
                     grown.append((track, keys))
                 elif track.dirty:
-                    remove.append(track.slot)
-                    if len(track) >= 2:
-                        self._add_smart(track, factors, added)
-                    else:
-                        track.in_graph, track.slot = False, None
+                    self._rebuild(track, remove, factors, added)
             elif id(track) in joining:
                 self._add_smart(track, factors, added)
         return TrackChanges(remove, added, grown)
@@ -265,6 +257,16 @@ class TrackFactors:
         room = max(self.cfg["fixed_lag.max_landmarks"] - held, 0)
         due.sort(key=len, reverse=True)
         return {id(t) for t in due[:room]}
+
+    def _rebuild(self, track: Track, remove: list[int], factors: gtsam.NonlinearFactorGraph,
+                 added: list[tuple[Track, int | None]]) -> None:
+        """Replace a track's smart factor by one over its observations now (its slot goes
+        in the same update); with fewer than two left it leaves the graph."""
+        remove.append(track.slot)
+        if len(track) >= 2:
+            self._add_smart(track, factors, added)
+        else:
+            track.in_graph, track.slot = False, None
 
     def _add_smart(self, track: Track, factors: gtsam.NonlinearFactorGraph,
                    added: list[tuple[Track, int | None]]) -> None:
