@@ -52,6 +52,25 @@ def test_a_moving_bag_starts_in_motion_within_2_s(seed):
     assert ate(trajectory_of(outputs), recording.groundtruth).rmse_m < 0.08
 
 
+@pytest.mark.parametrize("seed", [1, 2, 3])
+def test_thirty_tracks_per_image_start_in_motion(seed):
+    """A sparse front-end (30 tracks per image): its points, triangulated from a pair of
+    little parallax, reproject several pixels off in the window's far frames, and a PnP
+    gate at the pixel noise refused every window (the run waited for a rest that never
+    came). The start comes later than with 100 tracks, but from the data."""
+    recording = synthetic_recording(CFG, TrackParams(target_per_frame=30), seed,
+                                    duration_s=16.0, spec=flight(moving_start=True))
+    estimator = Estimator(CFG)
+    outputs = feed.run(estimator, recording)
+    info = estimator.init_info
+    assert info is not None and info.mode_used == "motion", estimator.reason
+    assert (outputs[0].estimate.t_ns - recording.frames[0].t_ns) * 1e-9 <= 3.5
+    dv, tilt = handover_errors(outputs[0], recording)
+    assert dv < 0.1 and tilt < 1.0
+    assert estimator.state == TrackingState.TRACKING
+    assert ate(trajectory_of(outputs), recording.groundtruth).rmse_m < 0.06
+
+
 def test_a_reset_in_flight_starts_again_in_motion():
     recording = synthetic_recording(CFG, TrackParams(), seed=3, duration_s=20.0,
                                     spec=flight(moving_start=True))

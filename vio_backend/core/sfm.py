@@ -35,9 +35,15 @@ from .types import FeatureFrame
 # the median of the rotation-compensated flow is the stricter measure).
 MIN_PAIR_TRACKS = 20
 MIN_PARALLAX_PX = 15.0
-# RANSAC thresholds [px] for the essential matrix and PnP, at 1 px feature noise.
+# RANSAC thresholds [px] at 1 px feature noise: the essential matrix, a point's
+# reprojection into the two frames it is triangulated from, and PnP. A point triangulated
+# from a pair of little parallax carries a depth error that reprojects several pixels off
+# in a frame far from the pair (2.7-10 px on 30-track room flights, where every frame's
+# PnP then found fewer than 10 inliers at 3 px); the bundle adjustment, robust, fixes
+# those, so the PnP gate only has to catch gross errors.
 RANSAC_PX = 1.5
-PNP_RANSAC_PX = 3.0
+TRIANGULATION_PX = 3.0
+PNP_RANSAC_PX = 8.0
 # Work per attempt, bounded whatever the input: RANSAC iterations of one essential-matrix
 # fit (200 find a 5-point sample of inliers at 99.9 % when half the tracks are inliers),
 # and the frames tried as the reference. Without a bound, tracks that fit no motion made
@@ -212,7 +218,7 @@ def _triangulate(tracks: dict[int, dict[int, np.ndarray]], poses: dict[int, np.n
         for k in (a, b):
             p_c = poses[k][:3, :3] @ X + poses[k][:3, 3]
             uv = (K @ p_c)[:2] / p_c[2] if p_c[2] > 1e-6 else None
-            if uv is None or np.linalg.norm(uv - tracks[i][k]) > PNP_RANSAC_PX:
+            if uv is None or np.linalg.norm(uv - tracks[i][k]) > TRIANGULATION_PX:
                 ok = False
                 break
             centers.append(-poses[k][:3, :3].T @ poses[k][:3, 3])
