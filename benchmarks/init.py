@@ -3,10 +3,16 @@ against the same flight started from a 3 s rest (its moving part, so the rest's 
 near-zero error does not flatter it).
 
     python benchmarks/init.py [--out init.json] [--seeds 1 2] [--duration 20]
+    python benchmarks/init.py --cuts MH_01_easy:40 V1_01_easy:15 [--backend isam2]
 
 Each cell is one flight (speed scale, tracks per frame, seed) started in full motion; the
 rest start is the same path with a 3 s rest time-warped in before it. Prints a table and
 writes it as JSON.
+
+``--cuts SEQ:S`` instead cuts real-IMU EuRoC sequences (shared/data, synthesized tracks)
+S seconds in, as a bag recorded from the middle of a flight would be: how the cut run
+starts, and its ATE against the whole sequence's run over the same interval, each
+aligned on its own.
 """
 from __future__ import annotations
 
@@ -23,11 +29,12 @@ from vio_backend.core.estimator import Estimator
 from vio_backend.eval.metrics import ate
 from vio_backend.replay import trajectory_of
 from vio_backend.sim import feed
-from vio_backend.sim.bag_maker import synthetic_recording
+from vio_backend.sim.bag_maker import euroc_recording, synthetic_recording
 from vio_backend.sim.features import TrackParams
 from vio_backend.sim.trajectory import NS_PER_S, flight
 
 REST_S = 3.0
+EUROC = Path(__file__).resolve().parents[2] / "shared" / "data" / "euroc"
 
 
 def handover(output, recording) -> tuple[float, float]:
@@ -67,6 +74,42 @@ def cell(cfg: Config, speed: float, tracks: int, seed: int, duration: float) -> 
     return row
 
 
+def cut(cfg: Config, sequence: str, offset_s: float) -> dict:
+    """The sequence cut ``offset_s`` in, against the whole sequence's run (seed 1)."""
+    whole = euroc_recording(EUROC / sequence, cfg, TrackParams(), 1)
+    cut_rec = euroc_recording(EUROC / sequence, cfg, TrackParams(), 1, start_offset_s=offset_s)
+    whole_outputs = feed.run(Estimator(cfg), whole)
+    estimator = Estimator(cfg)
+    outputs = feed.run(estimator, cut_rec)
+    row = {"sequence": sequence, "offset_s": offset_s}
+    if estimator.init_info is None or not outputs:
+        return row | {"init": None, "reason": estimator.reason}
+    first = outputs[0].estimate.t_ns
+    same = [o for o in whole_outputs if o.estimate.t_ns >= first]
+    row |= {"init": estimator.init_info.mode_used,
+            "time_to_init_s": (first - cut_rec.frames[0].t_ns) / NS_PER_S,
+            "ate_m": ate(trajectory_of(outputs), cut_rec.groundtruth).rmse_m,
+            "whole_run_ate_m": ate(trajectory_of(same), whole.groundtruth).rmse_m}
+    row["ate_ratio"] = row["ate_m"] / row["whole_run_ate_m"]
+    return row
+
+
+def main_cuts(cfg: Config, cuts: list[str], out: Path) -> None:
+    rows = []
+    print("sequence offset | init  t_init | ATE cut, whole run over the same interval, ratio")
+    for spec in cuts:
+        sequence, offset = spec.rsplit(":", 1)
+        row = cut(cfg, sequence, float(offset))
+        rows.append(row)
+        if row["init"] is None:
+            print(f"{sequence} {offset} s | none: {row['reason']}")
+            continue
+        print(f"{sequence} {offset} s | {row['init']:6s} {row['time_to_init_s']:5.2f} s | "
+              f"{row['ate_m']:.4f} m, {row['whole_run_ate_m']:.4f} m, {row['ate_ratio']:.2f}",
+              flush=True)
+    out.write_text(json.dumps({"backend": cfg["backend"], "cuts": rows}, indent=1))
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", type=Path, default=Path("init.json"))
@@ -75,8 +118,13 @@ def main() -> None:
     parser.add_argument("--tracks", type=int, nargs="+", default=[30, 100])
     parser.add_argument("--duration", type=float, default=20.0)
     parser.add_argument("--backend", default="fixed_lag", choices=("isam2", "fixed_lag"))
+    parser.add_argument("--cuts", nargs="+", metavar="SEQ:S",
+                        help="real-IMU EuRoC sequences cut S s in (see above)")
     args = parser.parse_args()
     cfg = Config({"backend": args.backend})
+    if args.cuts:
+        main_cuts(cfg, args.cuts, args.out)
+        return
     rows = []
     print("speed tracks seed | init  t_init attempts ms/attempt | scale_sigma dv[m/s] "
           "tilt[deg] | ATE  rest-ATE ratio")
