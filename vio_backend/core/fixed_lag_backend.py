@@ -138,17 +138,19 @@ class FixedLagBackend:
                                 if t == newest and gtsam.Symbol(key).chr() in STATE_CHARS]
             if not self.fej:
                 self._relinearize_prior()
-            self._optimize()
+            start = gtsam.Values(self._estimate)  # the evaluation point before the new values
+            start.insert(values)
+            estimate = self._optimize(start=start)
             self.folded_slots = set()
-            self._marginalize_old()
-            self._estimate = self._evaluation_point()
+            for key in self._marginalize_old():
+                estimate.erase(key)
+            self._estimate = estimate
         return slots
 
     def refine(self, iterations: int) -> None:
         """Up to ``iterations`` more Levenberg-Marquardt steps on the window as it is."""
         with solver_errors():
-            self._optimize(iterations)
-            self._estimate = self._evaluation_point()
+            self._estimate = self._optimize(iterations, self._estimate)
 
     @property
     def estimate(self) -> gtsam.Values:
@@ -231,13 +233,17 @@ class FixedLagBackend:
             held.insert(key, d)
         return _retract_some(self._theta, held)
 
-    def _optimize(self, iterations: int | None = None) -> None:
+    def _optimize(self, iterations: int | None = None,
+                  start: gtsam.Values | None = None) -> gtsam.Values:
         """Gauss-Newton over the window, damped (Levenberg-Marquardt) only when a step
         would increase the error by more than the convergence tolerance: near the
         minimum a Gauss-Newton step can raise the error by rounding, and damping that
-        only costs solves. The last elimination is kept for the covariance."""
+        only costs solves. The last elimination is kept for the covariance. Returns the
+        evaluation point it ends at (``start``: the one it starts from, when the caller
+        has it; an accepted step's candidate is the next one, FEJ offsets included)."""
         graph = self._graph()
-        error = graph.error(self._evaluation_point())
+        point = start if start is not None else self._evaluation_point()
+        error = graph.error(point)
         for _ in range(iterations or self.max_iterations):
             linear = graph.linearize(self._theta)
             self._linear = linear
@@ -254,23 +260,25 @@ class FixedLagBackend:
                 new_error = graph.error(candidate)
                 lam *= LAMBDA_FACTOR
             if new_error > error:
-                return  # no step decreases the error: keep the current solution
+                return point  # no step decreases the error: keep the current solution
             self._accept(candidate, step)
+            point = candidate
             converged = error - new_error <= tolerance
             error = new_error
             if converged:
-                return
+                return point
+        return point
 
     def _accept(self, candidate: gtsam.Values, step: gtsam.VectorValues) -> None:
         """Move the linearization point to ``candidate``, except for the FEJ landmarks,
         which keep x0 and carry the step (taken from x0) as their offset."""
         if not self._fixed:
-            self._theta = candidate
+            self._theta = gtsam.Values(candidate)
             return
         for key in self._fixed:
             self._delta[key] = np.asarray(step.at(key))
         held = _subset(self._theta, sorted(self._fixed))
-        self._theta = candidate
+        self._theta = gtsam.Values(candidate)
         self._theta.update(held)
 
     # ------------------------------------------------------------------ marginalization
@@ -288,11 +296,13 @@ class FixedLagBackend:
         cutoff = self._cutoff(t_new)
         return [key for key, t in self._timestamps.items() if t < cutoff]
 
-    def _marginalize_old(self) -> None:
+    def _marginalize_old(self) -> list[int]:
+        """Marginalize the keys older than the lag; returns them."""
         cutoff = self._cutoff()
         leaving = sorted(k for k, t in self._timestamps.items() if t < cutoff)
         if leaving:
             self._marginalize(leaving)
+        return leaving
 
     def _marginalize(self, keys: list[int]) -> None:
         """Replace every factor touching ``keys`` by the Schur complement on the rest."""
@@ -302,7 +312,8 @@ class FixedLagBackend:
         for factor in folded:
             sources.add(factor)
         gaussians, separator = schur_prior(sources, self._theta, keys)
-        marginal_values = _subset(self._evaluation_point(), keys)
+        # the ablation's history rebuilds priors from the leaving states' last estimate
+        marginal_values = None if self.fej else _subset(self._evaluation_point(), keys)
         for slot in slots:
             self._remove(slot)
         for key in keys:

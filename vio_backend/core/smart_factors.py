@@ -9,6 +9,7 @@ thresholds below are pixels too.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from itertools import chain
 from typing import Iterable
 
 import gtsam
@@ -137,10 +138,15 @@ def _observations(tracks: list[Track],
     starts = np.concatenate([[0], np.cumsum(lengths)]).astype(int)
     if starts[-1] == 0:
         return Observations(np.zeros((0, 3, 3)), np.zeros((0, 3)), np.zeros((0, 2)), starts)
-    kfs = [kf for t in tracks for kf in t.keyframes]
-    return Observations(np.array([cameras[kf][0] for kf in kfs]),
-                        np.array([cameras[kf][1] for kf in kfs]),
-                        np.array([uv for t in tracks for uv in t.uv]), starts)
+    # one stacked array per camera, indexed per observation (a dict lookup and a small
+    # array per observation cost twice as much on ~1000 observations a keyframe)
+    kfs = list(cameras)
+    index = {kf: i for i, kf in enumerate(kfs)}
+    rows = [index[kf] for t in tracks for kf in t.keyframes]
+    R_WC = np.array([cameras[kf][0] for kf in kfs])
+    p_WC = np.array([cameras[kf][1] for kf in kfs])
+    return Observations(R_WC[rows], p_WC[rows],
+                        np.array(list(chain.from_iterable(t.uv for t in tracks))), starts)
 
 
 def triangulation_angle_deg(point_W: np.ndarray, centers_W: np.ndarray) -> float:
