@@ -8,7 +8,7 @@ from gtsam.symbol_shorthand import X
 from vio_backend.core.config import Config
 from vio_backend.core.smart_factors import SmartFactorBuilder, triangulation_angle_deg
 from vio_backend.core.tracks import Track
-from vio_backend.core.triangulation import VALID
+from vio_backend.core.triangulation import VALID, Triangulated
 
 CFG = Config()
 STATUS = {gtsam.TriangulationResult.Status.VALID: "valid",
@@ -111,3 +111,27 @@ def test_leave_one_out_matches_triangulating_each_subset():
         assert culprit == expected
         named += expected >= 0
     assert named >= 5
+
+
+def test_worst_observation_of_every_track_matches_argmax_per_track():
+    """The gates take each track's worst observation from one vectorized pass; it must be
+    np.argmax's answer track by track, ties (first one) and empty tracks included."""
+    rng = np.random.default_rng(5)
+    lengths = rng.integers(0, 7, size=200)
+    starts = np.concatenate([[0], np.cumsum(lengths)])
+    whitened = np.round(rng.exponential(size=starts[-1]) * 2) / 2  # rounding makes ties
+    whitened[rng.integers(0, len(whitened), 5)] = np.inf  # behind a camera
+    n = len(lengths)
+    found = Triangulated(np.zeros(n, int), np.zeros((n, 3)), np.zeros(n), np.zeros(n),
+                         whitened, starts)
+    index, value = found.worst()
+    ties = 0
+    for t in range(n):
+        errors = found.errors(t)
+        if len(errors) == 0:
+            assert (index[t], value[t]) == (-1, -np.inf)
+            continue
+        assert index[t] == int(np.argmax(errors))
+        assert value[t] == errors.max()
+        ties += np.count_nonzero(errors == errors.max()) > 1
+    assert ties > 10

@@ -334,21 +334,16 @@ class TrackFactors:
         found = self.smart.reprojections(candidates, cameras)
         gate = self.cfg["tracks.outlier_gate_sigma"]
         self._repair(candidates, found.status, cameras, gate)
-        joining = set()
-        for i, track in enumerate(candidates):
-            if found.status[i] != VALID:
-                continue
-            errors = found.errors(i)
-            worst = int(np.argmax(errors))
-            if errors[worst] > gate:
-                self._reject(track, worst)
-                continue
-            # a point next to the cameras is a degenerate triangulation (tiny baseline with
-            # a wrong observation), whatever angle it subtends
-            if (found.parallax_deg[i] >= self.cfg["tracks.min_parallax_deg"]
-                    and found.min_range_m[i] >= self.cfg["tracks.min_range_m"]):
-                joining.add(id(track))
-        return joining
+        valid = found.status == VALID
+        worst, error = found.worst()
+        for i in np.flatnonzero(valid & (error > gate)):
+            self._reject(candidates[i], int(worst[i]))
+        # a point next to the cameras is a degenerate triangulation (tiny baseline with a
+        # wrong observation), whatever angle it subtends
+        ready = (valid & (error <= gate)
+                 & (found.parallax_deg >= self.cfg["tracks.min_parallax_deg"])
+                 & (found.min_range_m >= self.cfg["tracks.min_range_m"]))
+        return {id(candidates[i]) for i in np.flatnonzero(ready)}
 
     def gate_predicted(self, frame: FeatureFrame, uv: np.ndarray, selected: np.ndarray,
                        pose: gtsam.Pose3) -> None:
@@ -384,14 +379,12 @@ class TrackFactors:
         cameras = self.smart.cameras(estimate, {kf for t in smart for kf in t.keyframes})
         found = self.smart.reprojections(smart, cameras, parallax=False)
         self._repair(smart, found.status, cameras, gate)
-        for i, track in enumerate(smart):
-            if found.status[i] != VALID:
-                continue
-            track.point_W = found.points_W[i]
-            errors = found.errors(i)
-            worst = int(np.argmax(errors))
-            if errors[worst] > gate:
-                self._reject(track, worst)
+        valid = found.status == VALID
+        worst, error = found.worst()
+        for i in np.flatnonzero(valid):
+            smart[i].point_W = found.points_W[i]
+        for i in np.flatnonzero(valid & (error > gate)):
+            self._reject(smart[i], int(worst[i]))
 
     def _reject(self, track: Track, i: int) -> None:
         """Drop observation ``i`` of ``track`` as an outlier; a track in the graph left with

@@ -60,6 +60,24 @@ class Triangulated:
         """The whitened errors of track ``t``'s observations."""
         return self.whitened[self.starts[t]:self.starts[t + 1]]
 
+    def worst(self) -> tuple[np.ndarray, np.ndarray]:
+        """Per track, the index within the track of its largest whitened error (the first
+        of equal ones, as ``np.argmax``) and that error: the gates' question for every
+        track at once. -1 and -inf for a track without observations, -1 and NaN for one
+        with a NaN error (a track that is not valid)."""
+        n = len(self.starts) - 1
+        lengths = np.diff(self.starts)
+        index, value = np.full(n, -1), np.full(n, -np.inf)
+        nonempty = lengths > 0
+        if not nonempty.any():
+            return index, value
+        value[nonempty] = np.maximum.reduceat(self.whitened, self.starts[:-1][nonempty])
+        owner = np.repeat(np.arange(n), lengths)
+        hits = np.flatnonzero(self.whitened == value[owner])
+        first = hits[np.r_[True, owner[hits][1:] != owner[hits][:-1]]]
+        index[owner[first]] = first - self.starts[owner[first]]
+        return index, value
+
 
 def project(K: np.ndarray, R_WC: np.ndarray, p_WC: np.ndarray,
             points_W: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
