@@ -135,3 +135,7 @@ def test_worst_observation_of_every_track_matches_argmax_per_track():
         assert value[t] == errors.max()
         ties += np.count_nonzero(errors == errors.max()) > 1
     assert ties > 10
+    only_nan = Triangulated(np.zeros(2, int), np.zeros((2, 3)), np.zeros(2), np.zeros(2),
+                            np.array([np.nan, np.nan, np.nan]), np.array([0, 2, 3]))
+    index, value = only_nan.worst()
+    assert list(index) == [-1, -1] and np.isnan(value).all()

@@ -74,6 +74,8 @@ class Triangulated:
         value[nonempty] = np.maximum.reduceat(self.whitened, self.starts[:-1][nonempty])
         owner = np.repeat(np.arange(n), lengths)
         hits = np.flatnonzero(self.whitened == value[owner])
+        if not len(hits):
+            return index, value
         first = hits[np.r_[True, owner[hits][1:] != owner[hits][:-1]]]
         index[owner[first]] = first - self.starts[owner[first]]
         return index, value
