@@ -140,7 +140,7 @@ class FixedLagBackend:
                 self._relinearize_prior()
             start = gtsam.Values(self._estimate)  # the evaluation point before the new values
             start.insert(values)
-            estimate = self._optimize(start=start)
+            estimate = self._optimize(start)
             self.folded_slots = set()
             for key in self._marginalize_old():
                 estimate.erase(key)
@@ -150,7 +150,7 @@ class FixedLagBackend:
     def refine(self, iterations: int) -> None:
         """Up to ``iterations`` more Levenberg-Marquardt steps on the window as it is."""
         with solver_errors():
-            self._estimate = self._optimize(iterations, self._estimate)
+            self._estimate = self._optimize(self._estimate, iterations)
 
     @property
     def estimate(self) -> gtsam.Values:
@@ -233,16 +233,15 @@ class FixedLagBackend:
             held.insert(key, d)
         return _retract_some(self._theta, held)
 
-    def _optimize(self, iterations: int | None = None,
-                  start: gtsam.Values | None = None) -> gtsam.Values:
+    def _optimize(self, start: gtsam.Values, iterations: int | None = None) -> gtsam.Values:
         """Gauss-Newton over the window, damped (Levenberg-Marquardt) only when a step
         would increase the error by more than the convergence tolerance: near the
         minimum a Gauss-Newton step can raise the error by rounding, and damping that
-        only costs solves. The last elimination is kept for the covariance. Returns the
-        evaluation point it ends at (``start``: the one it starts from, when the caller
-        has it; an accepted step's candidate is the next one, FEJ offsets included)."""
+        only costs solves. The last elimination is kept for the covariance. ``start`` is
+        the evaluation point it starts from (theta with the FEJ offsets); returns the one
+        it ends at (an accepted step's candidate is the next one, offsets included)."""
         graph = self._graph()
-        point = start if start is not None else self._evaluation_point()
+        point = start
         error = graph.error(point)
         for _ in range(iterations or self.max_iterations):
             linear = graph.linearize(self._theta)
