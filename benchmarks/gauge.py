@@ -44,22 +44,24 @@ def _yaw_deg(outputs) -> np.ndarray:
                                for o in outputs]))
 
 
+def _figures(outputs, ate_m: float | None) -> dict:
+    yaw = _yaw_deg(outputs)
+    return {"start": yaw[0], "min": yaw.min(), "end": yaw[-1], "ratio": yaw.min() / yaw[0],
+            "ate_m": ate_m}
+
+
 def _synthetic(name: str, yaw_prior: float, seed: int, duration: float) -> dict:
     cfg = Config({**CONFIGS[name], "init.yaw_position_sigma": yaw_prior})
     recording = synthetic_recording(cfg, TrackParams(), seed=seed, duration_s=duration)
     outputs = feed.run(Estimator(cfg), recording)
-    yaw = _yaw_deg(outputs)
-    return {"start": yaw[0], "min": yaw.min(), "end": yaw[-1], "ratio": yaw.min() / yaw[0],
-            "ate_m": ate(trajectory_of(outputs), recording.groundtruth).rmse_m}
+    return _figures(outputs, ate(trajectory_of(outputs), recording.groundtruth).rmse_m)
 
 
 def _bag(name: str, yaw_prior: float, bag: str) -> dict:
     cfg = load_config(None, {**CONFIGS[name], "init.yaw_position_sigma": yaw_prior})
     with tempfile.TemporaryDirectory() as out:
         result = run_replay(bag, out, cfg, stream=None)
-    yaw = _yaw_deg(result.outputs)
-    return {"start": yaw[0], "min": yaw.min(), "end": yaw[-1], "ratio": yaw.min() / yaw[0],
-            "ate_m": result.metrics.get("ate_rmse_m")}
+    return _figures(result.outputs, result.metrics.get("ate_rmse_m"))
 
 
 def main() -> int:

@@ -233,15 +233,14 @@ class FixedLagBackend:
             held.insert(key, d)
         return _retract_some(self._theta, held)
 
-    def _optimize(self, start: gtsam.Values, iterations: int | None = None) -> gtsam.Values:
+    def _optimize(self, point: gtsam.Values, iterations: int | None = None) -> gtsam.Values:
         """Gauss-Newton over the window, damped (Levenberg-Marquardt) only when a step
         would increase the error by more than the convergence tolerance: near the
         minimum a Gauss-Newton step can raise the error by rounding, and damping that
-        only costs solves. The last elimination is kept for the covariance. ``start`` is
+        only costs solves. The last elimination is kept for the covariance. ``point`` is
         the evaluation point it starts from (theta with the FEJ offsets); returns the one
         it ends at (an accepted step's candidate is the next one, offsets included)."""
         graph = self._graph()
-        point = start
         error = graph.error(point)
         for _ in range(iterations or self.max_iterations):
             linear = graph.linearize(self._theta)
