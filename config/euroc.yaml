@@ -1,4 +1,4 @@
-# EuRoC MAV calibration (cam0, ADIS16448) and estimator settings.
+# EuRoC MAV calibration (cam0, cam1, ADIS16448) and estimator settings.
 # Every parameter is described in README.md (Configuration reference).
 vio_backend:
   ros__parameters:
@@ -54,6 +54,40 @@ vio_backend:
       - 752.0
       - 480.0
       pixel_sigma: 1.0
+    cameras:
+      count: 1
+    camera1:
+      T_BC:
+      - 0.0125552670891
+      - -0.999755099723
+      - 0.0182237714554
+      - -0.0198435579556
+      - 0.999598781151
+      - 0.0130119051815
+      - 0.0251588363115
+      - 0.0453689425024
+      - -0.0253898008918
+      - 0.0179005838253
+      - 0.999517347078
+      - 0.00786212447038
+      - 0.0
+      - 0.0
+      - 0.0
+      - 1.0
+      intrinsics:
+      - 457.587
+      - 456.134
+      - 379.999
+      - 255.238
+      distortion_model: radtan
+      distortion_coefficients:
+      - -0.28368365
+      - 0.07451284
+      - -0.00010473
+      - -3.555907e-05
+      resolution:
+      - 752.0
+      - 480.0
     init:
       mode: auto
       motion_retry_s: 0.5

@@ -60,3 +60,22 @@ def test_readme_documents_every_parameter():
     readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
     missing = [p.name for p in PARAMETERS if f"`{p.name}`" not in readme]
     assert missing == []
+
+
+def test_stereo_yaml_is_the_mono_one_with_two_cameras():
+    mono = parameters_from_yaml(default_config_path().read_text())
+    stereo = parameters_from_yaml(default_config_path("euroc_stereo.yaml").read_text())
+    assert {k for k in mono if mono[k] != stereo[k]} == {"cameras.count"}
+    cfg = load_config(default_config_path("euroc_stereo.yaml"))
+    assert cfg["cameras.count"] == 2
+    assert len(cfg.rig_T_BC) == 2
+    # EuRoC's stereo baseline is about 11 cm
+    assert np.linalg.norm(cfg.rig_T_BC[1][:3, 3] - cfg.rig_T_BC[0][:3, 3]) == pytest.approx(
+        0.110, abs=0.002)
+    assert cfg.camera_K(1)[0, 2] == pytest.approx(379.999)
+
+
+def test_stereo_rig_without_baseline_is_refused():
+    with pytest.raises(ConfigError, match="camera1.T_BC.*needs a baseline"):
+        Config({"cameras.count": 2, "camera1.T_BC": Config()["camera.T_BC"]})
+    Config({"camera1.T_BC": Config()["camera.T_BC"]})  # unused with one camera

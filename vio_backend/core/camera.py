@@ -51,10 +51,16 @@ class CameraModel:
         object.__setattr__(self, "resolution", (int(self.resolution[0]), int(self.resolution[1])))
 
     @classmethod
-    def from_config(cls, cfg: Any) -> "CameraModel":
-        """The cam0 model of a :class:`vio_backend.core.config.Config`."""
-        width, height = cfg["camera.resolution"]
-        return cls(cfg.K, cfg["camera.distortion_model"], cfg.distortion, (width, height))
+    def from_config(cls, cfg: Any, camera: int = 0) -> "CameraModel":
+        """Camera ``camera``'s model in a :class:`vio_backend.core.config.Config` (0: the
+        ``camera.*`` parameters, 1: ``camera1.*``)."""
+        from .config import camera_prefix
+
+        prefix = camera_prefix(camera)
+        width, height = cfg[f"{prefix}.resolution"]
+        return cls(cfg.camera_K(camera), cfg[f"{prefix}.distortion_model"],
+                   np.asarray(cfg[f"{prefix}.distortion_coefficients"], dtype=float),
+                   (width, height))
 
     @property
     def width(self) -> int:

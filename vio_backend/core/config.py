@@ -46,13 +46,21 @@ def _p(name: str, default: Any, description: str, **kw: Any) -> ParamSpec:
     return ParamSpec(name, default, description, **kw)
 
 
-# EuRoC MAV calibration (cam0 and the ADIS16448 IMU), from the dataset's sensor.yaml files.
+# EuRoC MAV calibration (cam0, cam1 and the ADIS16448 IMU), from the dataset's sensor.yaml
+# files.
 EUROC_T_BC = (
     0.0148655429818, -0.999880929698, 0.00414029679422, -0.0216401454975,
     0.999557249008, 0.0149672133247, 0.025715529948, -0.064676986768,
     -0.0257744366974, 0.00375618835797, 0.999660727178, 0.00981073058949,
     0.0, 0.0, 0.0, 1.0,
 )
+EUROC_T_BC1 = (
+    0.0125552670891, -0.999755099723, 0.0182237714554, -0.0198435579556,
+    0.999598781151, 0.0130119051815, 0.0251588363115, 0.0453689425024,
+    -0.0253898008918, 0.0179005838253, 0.999517347078, 0.00786212447038,
+    0.0, 0.0, 0.0, 1.0,
+)
+MAX_CAMERAS = 2
 
 PARAMETERS: tuple[ParamSpec, ...] = (
     _p("backend", "fixed_lag", "Smoother: 'fixed_lag' (sliding window with FEJ "
@@ -104,6 +112,20 @@ PARAMETERS: tuple[ParamSpec, ...] = (
        "Distortion coefficients (radtan k1 k2 p1 p2; equidistant k1..k4).", length=4),
     _p("camera.resolution", [752.0, 480.0], "Image width, height [px].", length=2),
     _p("camera.pixel_sigma", 1.0, "Feature measurement noise [px].", min=1e-3, max=100.0),
+    _p("cameras.count", 1, "Cameras of the rig the estimator uses: 1 (cam0, camera.*) or 2 "
+       "(stereo: cam0 and cam1, camera1.*). Feature rows of other cameras are left out. "
+       "A track seen by both cameras of one keyframe triangulates from that keyframe.",
+       min=1, max=MAX_CAMERAS),
+    # --- Camera 1 (the second camera of a stereo rig; used when cameras.count is 2) ---
+    _p("camera1.T_BC", list(EUROC_T_BC1), "cam1 pose in the body frame: 4x4 row-major, maps "
+       "cam1 points into the body frame (EuRoC cam1 T_BS).", length=16),
+    _p("camera1.intrinsics", [457.587, 456.134, 379.999, 255.238],
+       "cam1 pinhole fu, fv, cu, cv [px].", length=4),
+    _p("camera1.distortion_model", "radtan", "Distortion of cam1's raw pixels.",
+       choices=("radtan", "equidistant", "none")),
+    _p("camera1.distortion_coefficients", [-0.28368365, 0.07451284, -0.00010473, -3.55590700e-05],
+       "cam1 distortion coefficients (radtan k1 k2 p1 p2; equidistant k1..k4).", length=4),
+    _p("camera1.resolution", [752.0, 480.0], "cam1 image width, height [px].", length=2),
     # --- Initialization ---
     _p("init.mode", "auto", "How the estimator starts (and restarts after a reset): 'rest' "
        "from a rest the images confirm (or the IMU alone, without images); 'motion' from a "
@@ -335,13 +357,21 @@ class Config:
         self._validate_relations()
 
     def _validate_relations(self) -> None:
-        _check_rigid("camera.T_BC", self.T_BC)
-        fu, fv, cu, cv = self["camera.intrinsics"]
-        if fu <= 0 or fv <= 0:
-            raise ConfigError("camera.intrinsics", f"focal lengths must be > 0, got {fu}, {fv}")
-        w, h = self["camera.resolution"]
-        if w <= 0 or h <= 0:
-            raise ConfigError("camera.resolution", f"must be > 0, got {w} x {h}")
+        for camera in range(self["cameras.count"]):
+            prefix = camera_prefix(camera)
+            _check_rigid(f"{prefix}.T_BC", self.camera_T_BC(camera))
+            fu, fv, cu, cv = self[f"{prefix}.intrinsics"]
+            if fu <= 0 or fv <= 0:
+                raise ConfigError(f"{prefix}.intrinsics",
+                                  f"focal lengths must be > 0, got {fu}, {fv}")
+            w, h = self[f"{prefix}.resolution"]
+            if w <= 0 or h <= 0:
+                raise ConfigError(f"{prefix}.resolution", f"must be > 0, got {w} x {h}")
+        if self["cameras.count"] > 1:
+            baseline = np.linalg.norm(self.camera_T_BC(1)[:3, 3] - self.T_BC[:3, 3])
+            if baseline < 1e-3:
+                raise ConfigError("camera1.T_BC", f"cam1 sits at cam0 ({baseline * 1e3:.2g} mm "
+                                  "apart): a stereo rig needs a baseline")
         if 0 < self["fixed_lag.lag_keyframes"] < 2:
             raise ConfigError("fixed_lag.lag_keyframes",
                               "must be 0 (use fixed_lag.lag_s) or at least 2")
@@ -371,6 +401,19 @@ class Config:
     def T_BC(self) -> np.ndarray:
         return np.asarray(self["camera.T_BC"], dtype=float).reshape(4, 4)
 
+    def camera_T_BC(self, camera: int) -> np.ndarray:
+        """Extrinsic of camera ``camera`` (0: ``camera.*``, 1: ``camera1.*``)."""
+        return np.asarray(self[f"{camera_prefix(camera)}.T_BC"], dtype=float).reshape(4, 4)
+
+    def camera_K(self, camera: int) -> np.ndarray:
+        fu, fv, cu, cv = self[f"{camera_prefix(camera)}.intrinsics"]
+        return np.array([[fu, 0.0, cu], [0.0, fv, cv], [0.0, 0.0, 1.0]])
+
+    @property
+    def rig_T_BC(self) -> list[np.ndarray]:
+        """The extrinsics of the cameras in use (``cameras.count``), cam0 first."""
+        return [self.camera_T_BC(c) for c in range(self["cameras.count"])]
+
     @property
     def K(self) -> np.ndarray:
         fu, fv, cu, cv = self["camera.intrinsics"]
@@ -379,6 +422,13 @@ class Config:
     @property
     def distortion(self) -> np.ndarray:
         return np.asarray(self["camera.distortion_coefficients"], dtype=float)
+
+
+def camera_prefix(camera: int) -> str:
+    """The parameter prefix of camera ``camera``: cam0 keeps the mono name ``camera``."""
+    if not 0 <= camera < MAX_CAMERAS:
+        raise ValueError(f"camera {camera} is not one of the {MAX_CAMERAS} a rig may have")
+    return "camera" if camera == 0 else f"camera{camera}"
 
 
 def flatten(tree: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
