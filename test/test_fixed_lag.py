@@ -127,8 +127,8 @@ def _watched_run(cfg):
     the window hold after each keyframe."""
     recording = synthetic_recording(cfg, TrackParams(), seed=3, duration_s=30.0)
     estimator = Estimator(cfg)
-    seen_in_prior: set[tuple[int, int]] = set()
-    violations: list[tuple[int, int]] = []
+    seen_in_prior: set[tuple[int, tuple[int, int]]] = set()
+    violations: list[tuple[int, tuple[int, int]]] = []
     restart = estimator.vision.restart_folded
 
     def watching_restart(backend, touched):
@@ -136,10 +136,10 @@ def _watched_run(cfg):
         for track in [*estimator.vision.tracks.tracks.values(), *estimator.vision.ended,
                       *touched]:
             if track.landmark is not None:
-                seen_in_prior.update((track.track_id, kf) for kf, slot in track.obs_slots.items()
-                                     if slot in folded)
+                seen_in_prior.update((track.track_id, view)
+                                     for view, slot in track.obs_slots.items() if slot in folded)
             elif track.in_graph and track.slot in folded:
-                seen_in_prior.update((track.track_id, kf) for kf in track.keyframes)
+                seen_in_prior.update((track.track_id, view) for view in track.views())
         restart(backend, touched)
 
     estimator.vision.restart_folded = watching_restart
@@ -149,9 +149,9 @@ def _watched_run(cfg):
         outputs += new
         if new:
             for track in estimator.vision.tracks.in_graph():
-                live = track.obs_slots if track.landmark is not None else track.keyframes
-                violations += [(track.track_id, kf) for kf in live
-                               if (track.track_id, kf) in seen_in_prior]
+                live = track.obs_slots if track.landmark is not None else track.views()
+                violations += [(track.track_id, view) for view in live
+                               if (track.track_id, view) in seen_in_prior]
     return recording, estimator, outputs, seen_in_prior, violations
 
 
@@ -372,8 +372,8 @@ def _links_across_blackout(seed: int, monkeypatch) -> list[int]:
         stamps[k] = t_ns
         held = {t.track_id for t in self.tracks.tracks.values() if t.landmark is not None}
         out = changes(self, backend, k, t_ns, *args, **kwargs)
-        links.extend(track.track_id for track, kf in out.added
-                     if track.track_id in held and kf == k and t_ns >= end
+        links.extend(track.track_id for track, view in out.added
+                     if track.track_id in held and view == (k, 0) and t_ns >= end
                      and stamps.get(track.keyframes[-2], 0) < begin)
         return out
 

@@ -76,7 +76,7 @@ def test_pixel_calibration_makes_vision_constrain_the_pose():
 
     unit = gtsam.SmartProjectionPoseFactorCal3_S2(
         gtsam.noiseModel.Isotropic.Sigma(2, 1.0 / 458.0), gtsam.Cal3_S2(1, 1, 0, 0, 0),
-        builder.body_P_cam, builder.params)
+        builder.body_P_cams[0], builder.params)
     for kf, xy in zip(track.keyframes, track.xy):
         unit.add(np.asarray(xy), X(kf))
     assert unit.point(_values(perturbed)).degenerate()
@@ -91,7 +91,7 @@ def test_whitened_errors_match_gtsam_camera_projection():
     R_WC, p_WC = builder.camera_poses(poses)
     ours = builder.whitened_errors(POINT, R_WC, p_WC, uv)
     for i, pose in enumerate(poses):
-        camera = gtsam.PinholeCameraCal3_S2(pose.compose(builder.body_P_cam), builder.K)
+        camera = gtsam.PinholeCameraCal3_S2(pose.compose(builder.body_P_cams[0]), builder.K)
         ref = np.linalg.norm(camera.project(POINT) - uv[i]) / CFG["camera.pixel_sigma"]
         assert ours[i] == pytest.approx(ref, rel=1e-9)
 
@@ -268,7 +268,7 @@ def test_two_tracks_on_one_spot_feed_one_factor(slid_first, with_pose):
     slid = _track(builder, poses, other_point)
     owner.track_id = 2  # the smaller id slid: a tie would keep it
     for track in (owner, slid):
-        del track.keyframes[4], track.xy[4], track.uv[4]
+        del track.keyframes[4], track.xy[4], track.uv[4], track.cams[4]
         track.point_W = (POINT if track is owner else other_point) if with_pose else None
         factors.tracks.tracks[track.track_id] = track
     spot = _track(builder, poses, POINT, [np.zeros(2)] * 4 + [np.array([0.3, -0.2])])

@@ -149,10 +149,12 @@ class Estimator:
     def add_features(self, frame: FeatureFrame) -> list[KeyframeOutput]:
         """Queue one image's tracks; it is processed once the IMU covers its stamp.
 
-        Only cam0's rows are used (the configuration calibrates one camera), one per track.
+        The rows of the cameras the rig uses (``cameras.count``) are kept, one per track
+        and camera. The vision factors take every camera's rows; what looks at motion in
+        the image (rest, keyframe choice, the start in motion, relocalization) takes cam0's.
         """
         self.stats.frames += 1
-        frame, refused = frame.of_camera(0)
+        frame, refused = frame.of_cameras(self.cfg["cameras.count"])
         self.stats.features_refused += refused
         if self._pending and frame.t_ns <= self._pending[-1].t_ns:
             return []  # stale or repeated image: its interval would be empty
@@ -218,17 +220,17 @@ class Estimator:
         return out
 
     def _process(self, frame: FeatureFrame) -> KeyframeOutput | None:
-        self.rest.add_frame(frame)
+        self.rest.add_frame(_cam0(frame))
         self.vision.watch(frame)
         if self._last is None:
             return self._try_initialize(frame)
         if self.imu.spacing_at(frame.t_ns) > self.cfg["imu.max_gap_s"] * 1e9:
             self.stats.frames_in_imu_gaps += 1
             return None  # no IMU around this image: a keyframe after the gap spans it
-        decision = self.policy.decide(frame)
+        decision = self.policy.decide(_cam0(frame))
         if not decision.is_keyframe:
             return None
-        if len(frame) < self.cfg["keyframe.min_features"] and not self._at_rest(
+        if len(_cam0(frame)) < self.cfg["keyframe.min_features"] and not self._at_rest(
                 self._last.t_ns, frame.t_ns, decision):
             self.stats.frames_without_features += 1
             return None  # bridged by the IMU: the next keyframe's factor spans the gap
@@ -248,7 +250,7 @@ class Estimator:
             check = self.rest.check(t_ns[keep], acc[keep], gyro[keep])
             if check.at_rest:
                 return self._start_at_rest(frame, check)
-        self._init_frames.append(frame)
+        self._init_frames.append(_cam0(frame))
         while frame.t_ns - self._init_frames[0].t_ns > dynamic_init.WINDOW_SPAN_NS:
             self._init_frames.popleft()
         motion_reason = ""
@@ -379,9 +381,9 @@ class Estimator:
         values.insert(B(k), state.bias)
         self._backend.update(factors, values, self._stamps(k, state.t_ns), [])
         if frame is not None:
-            self.policy.accept(frame)
+            self.policy.accept(_cam0(frame))
             self.vision.observe(k, frame)
-        features = len(frame) if frame is not None else 0
+        features = len(_cam0(frame)) if frame is not None else 0
         return self._finish(k, state.t_ns, start, 0.0, features, reason)
 
     def _stamps(self, k: int, t_ns: int) -> dict[int, float]:
@@ -440,11 +442,11 @@ class Estimator:
         grown = changes.tracks()
         self.vision.restart_folded(self._backend, grown)
         self.imu.consume_until(frame.t_ns)
-        self.policy.accept(frame)
+        self.policy.accept(_cam0(frame))
         self.vision.gate_solved(self._backend, [t for t in grown if t.in_graph])
         try:
             reason = f"bridged an IMU gap of {gap_s:.2f} s" if bridged else decision.reason
-            output = self._finish(k, frame.t_ns, start, solve_ms, len(frame), reason)
+            output = self._finish(k, frame.t_ns, start, solve_ms, len(_cam0(frame)), reason)
         except SolverError as exc:  # the solve worked, its marginal covariance did not
             return self._recover(frame, str(exc), start)
         if self._diverged(output.estimate):
@@ -676,3 +678,9 @@ def _bounded(cov: np.ndarray, sigmas: tuple[np.ndarray, np.ndarray]) -> np.ndarr
     std = np.sqrt(np.clip(np.diag(cov), 0.0, None)) if np.all(np.isfinite(cov)) else high
     std = np.clip(RECOVERY_INFLATION * std, low, high)
     return np.diag(std**2)
+
+
+def _cam0(frame: FeatureFrame) -> FeatureFrame:
+    """cam0's rows of a frame (the frame itself with one camera)."""
+    cams = np.asarray(frame.camera_ids)
+    return frame.subset(cams == 0) if cams.any() else frame

@@ -5,6 +5,15 @@ calibration, GTSAM's triangulation rank tolerance (compared with singular values
 measurement units) declares every track degenerate, and ZERO_ON_DEGENERACY then silently
 removes all vision. So measurements are K·(x, y, 1), the noise is in pixels, and the
 thresholds below are pixels too.
+
+Every track's factor is a ``SmartProjectionRigFactor`` over the rig's cameras (cam0 alone,
+or cam0 and cam1), each with its own ``body_P_sensor``; each observation names its pose and
+its camera, so one keyframe may hold two observations of one point. With one camera it is
+the mono smart factor exactly (same error and linearization; ``test_smart_factors``).
+All cameras share cam0's pixel calibration: observations arrive as normalized coordinates,
+so a camera's own focal length would only rescale what one pixel of noise means (by 0.3 %
+between EuRoC's two cameras), and the batch triangulation of the gates stays one array
+problem.
 """
 from __future__ import annotations
 
@@ -20,6 +29,10 @@ from .config import Config
 from .tracks import Track
 from .triangulation import (STATUS_NAMES, VALID, Observations, Triangulated, leave_one_out,
                             triangulate, whitened_errors)
+
+
+# (keyframe, camera) -> that camera's rotation and position in the world
+Cameras = dict[tuple[int, int], tuple[np.ndarray, np.ndarray]]
 
 
 def make_params(cfg: Config) -> gtsam.SmartProjectionParams:
@@ -59,7 +72,11 @@ class SmartFactorBuilder:
         self.sigma = cfg["camera.pixel_sigma"]
         self.noise = gtsam.noiseModel.Isotropic.Sigma(2, self.sigma)
         self.T_BC = cfg.T_BC
-        self.body_P_cam = gtsam.Pose3(self.T_BC)
+        self.rig_T_BC = np.array(cfg.rig_T_BC)  # (cameras, 4, 4), cam0 first
+        self.body_P_cams = [gtsam.Pose3(T) for T in self.rig_T_BC]
+        self.rig = gtsam.CameraSetPinholePoseCal3_S2()
+        for body_P_cam in self.body_P_cams:
+            self.rig.push_back(gtsam.PinholePoseCal3_S2(body_P_cam, self.K))
         self.params = make_params(cfg)
         # the same thresholds for the gates' own triangulation (triangulation.py)
         self.rank_tolerance = cfg["tracks.rank_tolerance"]
@@ -70,11 +87,15 @@ class SmartFactorBuilder:
         """Normalized image coordinates (N, 2) -> pixels of the ideal (undistorted) pinhole."""
         return np.asarray(xy, dtype=float) @ self.K_mat[:2, :2].T + self.K_mat[:2, 2]
 
-    def build(self, track: Track) -> gtsam.SmartProjectionPoseFactorCal3_S2:
-        factor = gtsam.SmartProjectionPoseFactorCal3_S2(self.noise, self.K, self.body_P_cam,
-                                                        self.params)
-        for kf, uv in zip(track.keyframes, track.uv):
-            factor.add(uv, X(kf))
+    @property
+    def num_cameras(self) -> int:
+        return len(self.body_P_cams)
+
+    def build(self, track: Track) -> gtsam.SmartProjectionRigFactorPinholePoseCal3_S2:
+        factor = gtsam.SmartProjectionRigFactorPinholePoseCal3_S2(self.noise, self.rig,
+                                                                  self.params)
+        for kf, uv, cam in zip(track.keyframes, track.uv, track.cams):
+            factor.add(uv, X(kf), cam)
         return factor
 
     def reprojection(self, track: Track, values: gtsam.Values) -> Reprojection:
@@ -87,18 +108,17 @@ class SmartFactorBuilder:
                             float(found.parallax_deg[0]), float(found.min_range_m[0]))
 
     def reprojections(self, tracks: list[Track],
-                      cameras: dict[int, tuple[np.ndarray, np.ndarray]],
+                      cameras: Cameras,
                       parallax: bool = True) -> Triangulated:
         """Triangulate every track of ``tracks`` with the cameras of its keyframes
-        (``cameras``: keyframe -> camera rotation and position in the world), as the smart
+        (``cameras``: (keyframe, camera) -> rotation and position in the world), as the smart
         factors would, and whiten each observation's residual at its track's point
         (``parallax``: with the triangulation angles)."""
         return triangulate(_observations(tracks, cameras), self.K_mat, self.sigma,
                            self.rank_tolerance, self.max_distance_m, self.max_error_px,
                            parallax)
 
-    def culprits(self, tracks: list[Track], cameras: dict[int, tuple[np.ndarray, np.ndarray]],
-                 gate: float) -> np.ndarray:
+    def culprits(self, tracks: list[Track], cameras: Cameras, gate: float) -> np.ndarray:
         """Per track, the index of the one observation without which it triangulates
         validly with every other observation within ``gate``; -1 where none does (see
         ``triangulation.leave_one_out``)."""
@@ -106,22 +126,34 @@ class SmartFactorBuilder:
                              self.rank_tolerance, self.max_distance_m, self.max_error_px, gate)
 
     def cameras(self, values: gtsam.Values,
-                keyframes: Iterable[int]) -> dict[int, tuple[np.ndarray, np.ndarray]]:
-        """Camera rotation and position in the world at each keyframe's pose in ``values``."""
+                keyframes: Iterable[int]) -> Cameras:
+        """Rotation and position in the world of every camera of the rig at each keyframe's
+        pose in ``values``, keyed by (keyframe, camera)."""
         kfs = sorted(set(keyframes))
-        R_WC, p_WC = self.camera_poses([values.atPose3(X(kf)) for kf in kfs])
-        return {kf: (R_WC[i], p_WC[i]) for i, kf in enumerate(kfs)}
+        poses = [values.atPose3(X(kf)) for kf in kfs]
+        out = {}
+        for cam in range(self.num_cameras):
+            R_WC, p_WC = self.camera_poses(poses, cam)
+            out.update({(kf, cam): (R_WC[i], p_WC[i]) for i, kf in enumerate(kfs)})
+        return out
 
-    def camera_poses(self, poses_WB: list[gtsam.Pose3]) -> tuple[np.ndarray, np.ndarray]:
-        """Stacked camera rotations (M, 3, 3) and positions (M, 3) in the world."""
+    def camera_poses(self, poses_WB: list[gtsam.Pose3],
+                     cam: int | np.ndarray = 0) -> tuple[np.ndarray, np.ndarray]:
+        """Stacked rotations (M, 3, 3) and positions (M, 3) in the world of camera ``cam``
+        (one for all poses, or one per pose) at each pose."""
         R_WB = np.array([p.rotation().matrix() for p in poses_WB]).reshape(-1, 3, 3)
         p_WB = np.array([p.translation() for p in poses_WB]).reshape(-1, 3)
-        return R_WB @ self.T_BC[:3, :3], p_WB + R_WB @ self.T_BC[:3, 3]
+        if np.ndim(cam) == 0:
+            T_BC = self.rig_T_BC[int(cam)]
+            return R_WB @ T_BC[:3, :3], p_WB + R_WB @ T_BC[:3, 3]
+        T_BC = self.rig_T_BC[np.asarray(cam, dtype=int)]
+        return R_WB @ T_BC[:, :3, :3], p_WB + (R_WB @ T_BC[:, :3, 3, None])[..., 0]
 
     def projection(self, track: Track, i: int, landmark: int) -> gtsam.NonlinearFactor:
         """The explicit projection factor of observation ``i`` of ``track``."""
         return gtsam.GenericProjectionFactorCal3_S2(
-            track.uv[i], self.noise, X(track.keyframes[i]), landmark, self.K, self.body_P_cam)
+            track.uv[i], self.noise, X(track.keyframes[i]), landmark, self.K,
+            self.body_P_cams[track.cams[i]])
 
     def whitened_errors(self, point_W: np.ndarray, R_WC: np.ndarray, p_WC: np.ndarray,
                         uv: np.ndarray) -> np.ndarray:
@@ -132,19 +164,20 @@ class SmartFactorBuilder:
 
 
 def _observations(tracks: list[Track],
-                  cameras: dict[int, tuple[np.ndarray, np.ndarray]]) -> Observations:
-    """The observations of ``tracks``, flattened, with the camera of each."""
+                  cameras: Cameras) -> Observations:
+    """The observations of ``tracks``, flattened, with the camera of each (``cameras``:
+    (keyframe, camera) -> rotation and position in the world)."""
     lengths = [len(t) for t in tracks]
     starts = np.concatenate([[0], np.cumsum(lengths)]).astype(int)
     if starts[-1] == 0:
         return Observations(np.zeros((0, 3, 3)), np.zeros((0, 3)), np.zeros((0, 2)), starts)
     # one stacked array per camera, indexed per observation (a dict lookup and a small
     # array per observation cost twice as much on ~1000 observations a keyframe)
-    kfs = list(cameras)
-    index = {kf: i for i, kf in enumerate(kfs)}
-    rows = [index[kf] for t in tracks for kf in t.keyframes]
-    R_WC = np.array([cameras[kf][0] for kf in kfs])
-    p_WC = np.array([cameras[kf][1] for kf in kfs])
+    views = list(cameras)
+    index = {view: i for i, view in enumerate(views)}
+    rows = [index[view] for t in tracks for view in zip(t.keyframes, t.cams)]
+    R_WC = np.array([cameras[view][0] for view in views])
+    p_WC = np.array([cameras[view][1] for view in views])
     return Observations(R_WC[rows], p_WC[rows],
                         np.array(list(chain.from_iterable(t.uv for t in tracks))), starts)
 

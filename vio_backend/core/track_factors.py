@@ -18,7 +18,7 @@ import numpy as np
 from gtsam.symbol_shorthand import X
 
 from .config import Config
-from .smart_factors import SmartFactorBuilder
+from .smart_factors import Cameras, SmartFactorBuilder
 from .tracks import Track, TrackManager
 from .triangulation import BEHIND_CAMERA, OUTLIER, VALID
 from .types import EstimatorStats, FeatureFrame
@@ -40,13 +40,13 @@ _NO_IMAGE = (np.zeros(0, dtype=np.int64), np.zeros((0, 2)))
 
 @dataclass
 class TrackChanges:
-    """The vision side of one update: factor slots to remove; (track, keyframe) of every
-    factor appended to the update's graph (keyframe None for a smart factor, else the
-    projection factor of that keyframe); and the tracks whose factor in the graph was
-    grown in place, with its new keys."""
+    """The vision side of one update: factor slots to remove; (track, view) of every
+    factor appended to the update's graph (view None for a smart factor, else the
+    (keyframe, camera) of that observation's projection factor); and the tracks whose
+    factor in the graph was grown in place, with its new keys."""
 
     remove: list[int]
-    added: list[tuple[Track, int | None]]
+    added: list[tuple[Track, tuple[int, int] | None]]
     grown: list[tuple[Track, list[int]]]
 
     def affected(self) -> dict[int, list[int]]:
@@ -85,11 +85,12 @@ class TrackFactors:
 
     def observe(self, k: int, frame: FeatureFrame,
                 pose: gtsam.Pose3 | None = None) -> list[Track]:
-        """Add keyframe ``k``'s observations of the selected tracks, first refusing those
-        far off their triangulated point when ``pose`` (the prediction) is given; returns
-        the tracks that ended. Of two tracks on one spot only one is observed (see
-        ``_distinct``); the other ends here, and its id, if still reported later, starts
-        a new track: the old observations and the new ones are of two points."""
+        """Add keyframe ``k``'s observations of the selected tracks (every camera's rows),
+        first refusing those far off their triangulated point when ``pose`` (the
+        prediction) is given; returns the tracks that ended. Of two tracks on one spot of
+        cam0's image only one is observed (see ``_distinct``); the other ends here, and
+        its id, if still reported later, starts a new track: the old observations and the
+        new ones are of two points."""
         uv = self.smart.pixels(frame.xy)
         keep = self._distinct(frame, uv, pose)
         if not keep.all():
@@ -100,8 +101,10 @@ class TrackFactors:
         return self.tracks.observe_keyframe(k, frame, uv, selected)
 
     def watch(self, frame: FeatureFrame) -> None:
-        """Every image: remember where each track was, and how far it moved since the
-        image before (what tells a tracker that jumped from one that followed)."""
+        """Every image: remember where each track was in cam0, and how far it moved since
+        the image before (what tells a tracker that jumped from one that followed)."""
+        if np.any(frame.camera_ids):
+            frame = frame.subset(np.asarray(frame.camera_ids) == 0)
         ids = np.asarray(frame.ids, dtype=np.int64)
         uv = self.smart.pixels(frame.xy)
         moved = np.full(len(ids), np.inf)
@@ -122,7 +125,12 @@ class TrackFactors:
         such pair the one kept is the nearer to where it should be: for a triangulated
         track, its point seen from the predicted ``pose``; otherwise where it was in the
         previous image (a tracker that jumped moved more than one that followed). The same
-        point under two ids would count its measurements twice."""
+        point under two ids would count its measurements twice. Pairs are looked for in
+        cam0's image; a track left out there loses its other cameras' rows too (a stereo
+        front-end matches cam0's features into cam1)."""
+        cams = np.asarray(frame.camera_ids)
+        if cams.any():
+            return self._distinct_stereo(frame, uv, pose, cams)
         n = len(frame)
         keep = np.ones(n, dtype=bool)
         if n < 2:
@@ -148,21 +156,32 @@ class TrackFactors:
         self.stats.features_duplicate += int(n - keep.sum())
         return keep
 
+    def _distinct_stereo(self, frame: FeatureFrame, uv: np.ndarray,
+                         pose: gtsam.Pose3 | None, cams: np.ndarray) -> np.ndarray:
+        """``_distinct`` on cam0's rows, then every row of a track left out there."""
+        cam0 = cams == 0
+        kept0 = self._distinct(frame.subset(cam0), uv[cam0], pose)
+        dropped = np.asarray(frame.ids)[cam0][~kept0]
+        return ~np.isin(np.asarray(frame.ids), dropped)
+
     @staticmethod
-    def record_slots(added: list[tuple[Track, int | None]], slots: list[int]) -> None:
+    def record_slots(added: list[tuple[Track, tuple[int, int] | None]],
+                     slots: list[int]) -> None:
         """Store the slots the backend gave the factors ``changes`` appended."""
-        for (track, kf), slot in zip(added, slots):
-            if kf is None:
+        for (track, view), slot in zip(added, slots):
+            if view is None:
                 track.slot = slot
             else:
-                track.obs_slots[kf] = slot
+                track.obs_slots[view] = slot
             track.in_graph, track.dirty = True, False
 
     def points_seen(self, frame: FeatureFrame) -> tuple[np.ndarray, np.ndarray]:
-        """Triangulated points of the tracks ``frame`` sees (N x 3) and their normalized
-        image coordinates in it (N x 2)."""
+        """Triangulated points of the tracks ``frame`` (cam0's rows) sees (N x 3) and their
+        normalized image coordinates in it (N x 2)."""
         points, xy = [], []
         for i, feature in enumerate(frame.ids):
+            if frame.camera_ids[i] != 0:
+                continue
             track = self.tracks.tracks.get(int(feature))
             if track is not None and track.point_W is not None:
                 points.append(track.point_W)
@@ -190,7 +209,7 @@ class TrackFactors:
         leaving = self._leaving_keyframes(backend, t_ns)
         in_place = getattr(backend, "grows_factors_in_place", False)
         remove = list(self.remove_next)
-        added: list[tuple[Track, int | None]] = []
+        added: list[tuple[Track, tuple[int, int] | None]] = []
         grown: list[tuple[Track, list[int]]] = []
         self.ended = [t for t in self.ended if t.in_graph or t.landmark is not None]
         self.ended += [t for t in ended if t.in_graph]
@@ -203,15 +222,20 @@ class TrackFactors:
             if track.landmark is None and not track.in_graph:
                 if staying is not None:
                     track.keep_keyframes(staying)
-                if not track.ended and len(track) >= self.cfg["tracks.min_observations"]:
+                if not track.ended and (len(track) >= self.cfg["tracks.min_observations"]
+                                        or track.is_stereo()):
                     candidates.append(track)
         joining = self._ready_to_join(backend, candidates, k, predicted)
         promoted = self._to_promote(backend, tracks, leaving)
         for track in tracks:
             if track.landmark is not None:
-                if track.keyframes and track.keyframes[-1] == k and k not in track.obs_slots:
-                    factors.add(self.smart.projection(track, -1, track.landmark))
-                    added.append((track, k))
+                new = [i for i in range(len(track)) if track.keyframes[i] == k
+                       and (k, track.cams[i]) not in track.obs_slots] if (
+                    track.keyframes and track.keyframes[-1] == k) else []
+                for i in new:
+                    factors.add(self.smart.projection(track, i, track.landmark))
+                    added.append((track, (k, track.cams[i])))
+                if new:
                     stamps[track.landmark] = t_ns * 1e-9
             elif track.in_graph:
                 if id(track) in promoted:
@@ -226,10 +250,11 @@ class TrackFactors:
                     track.forget(leaving)
                     self._rebuild(track, remove, factors, added)
                 elif track.dirty and in_place and track.factor is not None:
-                    keys = [X(kf) for kf in track.keyframes[track.factor_len:]]
-                    for kf, uv in zip(track.keyframes[track.factor_len:],
-                                      track.uv[track.factor_len:]):
-                        track.factor.add(uv, X(kf))
+                    new = slice(track.factor_len, None)
+                    keys = list(dict.fromkeys(X(kf) for kf in track.keyframes[new]))
+                    for kf, uv, cam in zip(track.keyframes[new], track.uv[new],
+                                           track.cams[new]):
+                        track.factor.add(uv, X(kf), cam)
                     track.factor_len, track.dirty = len(track), False
                     grown.append((track, keys))
                 elif track.dirty:
@@ -259,7 +284,7 @@ class TrackFactors:
         return {id(t) for t in due[:room]}
 
     def _rebuild(self, track: Track, remove: list[int], factors: gtsam.NonlinearFactorGraph,
-                 added: list[tuple[Track, int | None]]) -> None:
+                 added: list[tuple[Track, tuple[int, int] | None]]) -> None:
         """Replace a track's smart factor by one over its observations now (its slot goes
         in the same update); with fewer than two left it leaves the graph."""
         remove.append(track.slot)
@@ -269,7 +294,7 @@ class TrackFactors:
             track.in_graph, track.slot = False, None
 
     def _add_smart(self, track: Track, factors: gtsam.NonlinearFactorGraph,
-                   added: list[tuple[Track, int | None]]) -> None:
+                   added: list[tuple[Track, tuple[int, int] | None]]) -> None:
         track.factor = self.smart.build(track)
         track.factor_len = len(track)
         factors.add(track.factor)
@@ -277,7 +302,7 @@ class TrackFactors:
 
     def _to_landmark(self, track: Track, factors: gtsam.NonlinearFactorGraph,
                      values: gtsam.Values, stamps: dict[int, float],
-                     stamp_s: float) -> list[tuple[Track, int | None]]:
+                     stamp_s: float) -> list[tuple[Track, tuple[int, int] | None]]:
         """Replace a smart factor by an explicit landmark and one projection factor per
         observation, before its oldest keyframe is marginalized. The marginalization then
         keeps the landmark in the prior's separator, so later observations of the same
@@ -291,7 +316,7 @@ class TrackFactors:
         for i in range(len(track)):
             factors.add(self.smart.projection(track, i, key))
         self.stats.tracks_to_landmarks += 1
-        return [(track, kf) for kf in track.keyframes]
+        return [(track, view) for view in track.views()]
 
     def _leaving_keyframes(self, backend: Any, t_ns: int) -> set[int]:
         """Keyframes the window marginalizes in this update (landmark edge policy only)."""
@@ -311,8 +336,8 @@ class TrackFactors:
         tracks = [*self.tracks.tracks.values(), *self.ended, *touched]
         for track in {id(t): t for t in tracks}.values():
             if track.landmark is not None:
-                for kf in [kf for kf, slot in track.obs_slots.items() if slot in folded]:
-                    del track.obs_slots[kf]  # that observation now lives in the prior
+                for view in [v for v, slot in track.obs_slots.items() if slot in folded]:
+                    del track.obs_slots[view]  # that observation now lives in the prior
                 if not estimate.exists(track.landmark):  # the landmark itself left
                     track.restart()
                     self.stats.tracks_restarted += 1
@@ -357,9 +382,12 @@ class TrackFactors:
                 points.append(track.point_W)
         if not rows:
             return
-        R_WC, p_WC = self.smart.camera_poses([pose])
-        errors = self.smart.whitened_errors(np.array(points), np.repeat(R_WC, len(rows), 0),
-                                            np.repeat(p_WC, len(rows), 0), uv[rows])
+        cams = np.asarray(frame.camera_ids)[rows]
+        if cams.any():
+            R_WC, p_WC = self.smart.camera_poses([pose] * len(rows), cams)
+        else:
+            R_WC, p_WC = (np.repeat(a, len(rows), 0) for a in self.smart.camera_poses([pose]))
+        errors = self.smart.whitened_errors(np.array(points), R_WC, p_WC, uv[rows])
         refused = np.asarray(rows)[errors > gate]
         selected[refused] = False
         self.stats.outliers_rejected += len(refused)
@@ -389,7 +417,7 @@ class TrackFactors:
     def _reject(self, track: Track, i: int) -> None:
         """Drop observation ``i`` of ``track`` as an outlier; a track in the graph left with
         fewer than two observations leaves it."""
-        track.remove_observation(track.keyframes[i])
+        track.remove_observation(i)
         track.point_W = None
         self.stats.outliers_rejected += 1
         if track.in_graph and len(track) < 2:
@@ -397,7 +425,7 @@ class TrackFactors:
             track.in_graph, track.slot = False, None
 
     def _repair(self, tracks: list[Track], status: np.ndarray,
-                cameras: dict[int, tuple[np.ndarray, np.ndarray]], gate: float) -> None:
+                cameras: Cameras, gate: float) -> None:
         """Tracks whose triangulation failed on their own observations: an outlier past the
         smart factor's rejection threshold, or a point dragged behind a camera. Their
         factors are inactive (GTSAM zeroes an invalid smart factor), so they constrain
@@ -431,20 +459,20 @@ class TrackFactors:
                         gate: float) -> None:
         """The same gate for landmark tracks: each one's worst observation still in the
         window loses its projection factor at the next update. All observations are
-        checked in one batch (a dozen landmarks each keyframe, one camera per keyframe)."""
+        checked in one batch (a dozen landmarks each keyframe)."""
         checked = []  # (track, indices of its observations still in the window)
         for track in tracks:
             if estimate.exists(track.landmark):
                 track.point_W = np.asarray(estimate.atPoint3(track.landmark))
-                rows = [i for i, kf in enumerate(track.keyframes) if kf in track.obs_slots]
+                rows = [i for i, view in enumerate(track.views()) if view in track.obs_slots]
                 if rows:
                     checked.append((track, rows))
         if not checked:
             return
-        kfs = [t.keyframes[i] for t, rows in checked for i in rows]
-        cameras = self.smart.cameras(estimate, kfs)
-        R_WC = np.array([cameras[kf][0] for kf in kfs])
-        p_WC = np.array([cameras[kf][1] for kf in kfs])
+        views = [(t.keyframes[i], t.cams[i]) for t, rows in checked for i in rows]
+        cameras = self.smart.cameras(estimate, [kf for kf, _ in views])
+        R_WC = np.array([cameras[view][0] for view in views])
+        p_WC = np.array([cameras[view][1] for view in views])
         points = np.repeat([t.point_W for t, _ in checked], [len(r) for _, r in checked], axis=0)
         uv = np.array([t.uv[i] for t, rows in checked for i in rows])
         errors = self.smart.whitened_errors(points, R_WC, p_WC, uv)
@@ -454,9 +482,9 @@ class TrackFactors:
             start += len(rows)
             worst = int(np.argmax(mine))
             if mine[worst] > gate:
-                kf = track.keyframes[rows[worst]]
-                self.remove_next.append(track.obs_slots.pop(kf))
-                track.remove_observation(kf)
+                i = rows[worst]
+                self.remove_next.append(track.obs_slots.pop((track.keyframes[i], track.cams[i])))
+                track.remove_observation(i)
                 self.stats.outliers_rejected += 1
 
 def _close_pairs(uv: np.ndarray, radius: float) -> np.ndarray:

@@ -67,6 +67,23 @@ class FeatureFrame:
         return (FeatureFrame(self.t_ns, ids[keep], xy[keep],
                              np.asarray(self.camera_ids)[keep]), len(self) - len(keep))
 
+    def of_cameras(self, count: int) -> tuple[FeatureFrame, int]:
+        """The rows of cameras ``0 .. count - 1`` an estimator with that rig can use, and
+        how many others there were: finite coordinates, the first row of each (track id,
+        camera). With one camera this is ``of_camera(0)``."""
+        if count == 1:
+            return self.of_camera(0)
+        xy = np.asarray(self.xy, dtype=float).reshape(len(self), 2)
+        ids = np.asarray(self.ids, dtype=np.int64)
+        cams = np.asarray(self.camera_ids, dtype=np.int64)
+        usable = np.flatnonzero((cams >= 0) & (cams < count) & np.all(np.isfinite(xy), axis=1))
+        _, first = np.unique(np.stack([ids[usable], cams[usable]], axis=1), axis=0,
+                             return_index=True)
+        keep = usable[np.sort(first)]
+        if len(keep) == len(self):
+            return self, 0
+        return FeatureFrame(self.t_ns, ids[keep], xy[keep], cams[keep]), len(self) - len(keep)
+
     def subset(self, keep: np.ndarray) -> FeatureFrame:
         """The rows where ``keep`` (a boolean mask) is true."""
         return FeatureFrame(self.t_ns, np.asarray(self.ids)[keep],
