@@ -9,7 +9,7 @@ from shared_data import shared_data
 
 from vio_backend.core.geometry import quat_to_rot, rot_to_quat, so3_exp
 from vio_backend.eval.metrics import (ate, chi2_band, latency_stats, nees, pose_errors,
-                                      posyaw_alignment, rpe)
+                                      posyaw_alignment, rpe, scale_error)
 
 from vio_backend.io.groundtruth import Trajectory
 
@@ -274,3 +274,12 @@ def test_openvins_v1_01_against_vicon2gt_reproduces_the_reference_value() -> Non
     assert se3.num_matched == 2760
     assert se3.rmse_m == pytest.approx(0.052, abs=0.002)
     assert posyaw.rmse_m == pytest.approx(0.053, abs=0.002)
+
+
+@pytest.mark.parametrize("factor", [0.96, 1.0, 1.03])
+def test_scale_error_of_a_scaled_moved_copy(factor: float) -> None:
+    ref = lissajous()
+    R = so3_exp(np.array([0.3, -0.2, 1.1]))
+    scaled = make_traj(ref.t_ns, factor * ref.positions, rotations_of(ref))
+    est = transformed(scaled, R, np.array([4.0, -2.0, 0.7]))
+    assert scale_error(est, ref) == pytest.approx(factor - 1.0, abs=1e-9)

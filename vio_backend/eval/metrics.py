@@ -204,6 +204,18 @@ def ate(estimate: Any, reference: Any, max_diff_s: float = 0.01,
     )
 
 
+def scale_error(estimate: Any, reference: Any, max_diff_s: float = 0.01) -> float:
+    """How much longer the estimate's distances are than the reference's, as a fraction
+    (0.03: 3 % too long), from the Sim(3) Umeyama alignment (evo, ``correct_scale``): the
+    metric scale error that a monocular estimator drifts in and stereo observes."""
+    matched = _associate(estimate, reference, max_diff_s)
+    try:
+        _, _, s = matched.est.align(matched.ref, correct_scale=True)
+    except EvoException as exc:
+        raise ValueError(f"Sim(3) alignment failed: {exc}") from exc
+    return float(1.0 / s - 1.0)
+
+
 def _pairs_by_time(stamps_s: np.ndarray, delta_s: float) -> list[tuple[int, int]]:
     """Consecutive, non-overlapping index pairs at least ``delta_s`` apart in time.
 

@@ -16,7 +16,7 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-from vio_backend.eval.metrics import ate, latency_stats, rpe
+from vio_backend.eval.metrics import ate, latency_stats, rpe, scale_error
 
 
 def to_plain(value: Any) -> Any:
@@ -64,6 +64,7 @@ def build_metrics(*, num_keyframes: int, wall_time_s: float,
     notes: list[str] = []
     ate_summary = None
     rpe_result = None
+    scale = None
     if reference is None:
         notes.append("no ground truth: ATE and RPE not computed")
     elif estimate is None or len(estimate.t_ns) == 0:
@@ -71,6 +72,7 @@ def build_metrics(*, num_keyframes: int, wall_time_s: float,
     else:
         try:
             ate_summary = ate(estimate, reference, max_diff_s=max_diff_s, align="se3").summary()
+            scale = scale_error(estimate, reference, max_diff_s=max_diff_s)
         except ValueError as exc:
             notes.append(f"ATE not computed: {exc}")
         try:
@@ -84,6 +86,7 @@ def build_metrics(*, num_keyframes: int, wall_time_s: float,
     metrics: dict[str, Any] = {
         "ate_rmse_m": ate_summary["rmse_m"] if ate_summary else None,
         "ate": ate_summary,
+        "scale_error": scale,
         "rpe": rpe_result,
         "num_keyframes": int(num_keyframes),
         "wall_time_s": float(wall_time_s),
@@ -126,7 +129,9 @@ def format_summary(metrics: Mapping[str, Any]) -> str:
         lines.append(
             f"ATE  {ate_s['rmse_m']:.3f} m RMSE, SE(3)-aligned (mean {ate_s['mean_m']:.3f}, "
             f"max {ate_s['max_m']:.3f} m; {ate_s['num_matched']} poses, "
-            f"{ate_s['coverage']:.0%} of the run)")
+            f"{ate_s['coverage']:.0%} of the run)"
+            + (f"; scale error {100 * metrics['scale_error']:+.2f} %"
+               if metrics.get("scale_error") is not None else ""))
     else:
         lines.append("ATE  n/a")
     rpe_s = metrics.get("rpe")
