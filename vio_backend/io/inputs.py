@@ -5,9 +5,11 @@ It converts them (``messages``), counts and reports what it had to drop, and not
 going backwards (a looped bag, a restarted ``ros2 bag play``), which resets the estimator.
 Warnings are rate-limited per kind so a broken publisher cannot flood the log.
 
-The estimator calibrates one camera, so rows of other cameras (a VINS-Fusion front-end in
-stereo mode repeats every matched point with ``camera_id`` 1) are dropped here, counted
-and warned about once.
+The estimator uses the cameras ``0 .. cameras.count - 1`` (cam0 alone, or the stereo pair
+cam0 and cam1). Their rows reach it with their ``camera_ids``; rows of other cameras (a
+VINS-Fusion front-end in stereo mode repeats every matched point with ``camera_id`` 1, which
+a monocular configuration does not use) are dropped here, counted as
+``features_other_camera`` and warned about once.
 
 No single message may end the host: an exception the estimator raises while taking a
 message, instead of turning it into one of its own recoveries, is a defect, but one
@@ -16,10 +18,12 @@ place), counts it, resets the estimator as ``~/reset`` would, and goes on. Hosts
 the reset through ``counters.estimator_exceptions``.
 
 Raw-pixel tracks (``features.raw_pixels``): a front-end that publishes distorted pixels
-instead of normalized points gets them undistorted here, with the intrinsics of the newest
-``camera_info`` message (``features.use_camera_info``) or, until one arrives, those of the
-``camera.*`` parameters. The pixels are the ``u``, ``v`` channels, or the points' x, y when
-the message has no such channels.
+instead of normalized points gets them undistorted here, each camera's rows with that
+camera's own model: the intrinsics of the newest ``camera_info`` message of that camera
+(``features.use_camera_info``; the host says which camera a message belongs to, from its
+topic ``camN/camera_info``) or, until one arrives, those of the camera's parameters
+(``camera.*`` for cam0, ``camera1.*`` for cam1). The pixels are the ``u``, ``v`` channels,
+or the points' x, y when the message has no such channels.
 """
 from __future__ import annotations
 
@@ -31,6 +35,7 @@ from typing import Any, Callable
 import numpy as np
 
 from ..core.camera import CameraModel
+from ..core.config import MAX_CAMERAS
 from ..core.estimator import Estimator, KeyframeOutput
 from ..core.types import FeatureFrame, ImuSample
 from .messages import (MessageError, ParsedFeatures, camera_from_info, features_from_msg,
@@ -39,7 +44,14 @@ from .messages import (MessageError, ParsedFeatures, camera_from_info, features_
 # An IMU stamp this far behind the newest one is a jump back in time, not a late sample.
 TIME_JUMP_BACK_NS = 500_000_000
 WARN_EVERY_NS = 5_000_000_000  # at most one warning per kind per 5 s of data time
-CAMERA = 0  # the one camera the configuration describes (camera.*)
+CONFIGURED, FROM_CAMERA_INFO = "configured", "camera_info"  # where a camera's model came from
+
+
+def camera_info_topic(camera: int) -> str:
+    """The (relative) camera_info topic of camera ``camera``: ``cam0/camera_info``, ...
+    Hosts subscribe it, or read it from a bag with a leading '/', and pass ``camera``
+    to :meth:`InputAdapter.on_camera_info` with every message."""
+    return f"cam{int(camera)}/camera_info"
 
 
 @dataclass
@@ -52,7 +64,7 @@ class InputCounters:
     time_jumps: int = 0
     camera_info_messages: int = 0
     malformed_camera_info: int = 0
-    features_other_camera: int = 0  # rows of cameras other than cam0, dropped
+    features_other_camera: int = 0  # rows of cameras beyond cameras.count, dropped
     estimator_exceptions: int = 0  # each followed by an estimator reset
 
 
@@ -60,10 +72,12 @@ class InputCounters:
 class InputAdapter:
     """Feeds one estimator; ``warn`` receives human-readable, rate-limited warnings.
 
-    ``n_cams``, ``raw_pixels`` and ``use_camera_info`` default (None) to the estimator's
-    configuration (``features.*``), so every host reads them the same way; ``camera`` is
-    the model raw pixels are undistorted with until a camera_info message replaces it
-    (default: the ``camera.*`` parameters).
+    ``n_cams``, ``raw_pixels``, ``use_camera_info`` and ``camera_count`` default (None) to
+    the estimator's configuration (``features.*``, ``cameras.count``), so every host reads
+    them the same way. ``cameras`` holds one model per camera in use, the ones raw pixels
+    are undistorted with (default: ``CameraModel.from_config(cfg, camera)``); a camera's
+    camera_info message replaces its model, and ``camera_sources`` says for each camera
+    where its model came from (``configured`` or ``camera_info``).
     """
 
     estimator: Estimator
@@ -71,7 +85,8 @@ class InputAdapter:
     n_cams: int | None = None
     raw_pixels: bool | None = None
     use_camera_info: bool | None = None
-    camera: CameraModel | None = None
+    camera_count: int | None = None
+    cameras: list[CameraModel] | None = None
     counters: InputCounters = field(default_factory=InputCounters)
     _last_imu_ns: int | None = None
     _last_warned: dict = field(default_factory=dict)
@@ -85,14 +100,42 @@ class InputAdapter:
             self.raw_pixels = bool(cfg["features.raw_pixels"])
         if self.use_camera_info is None:
             self.use_camera_info = bool(cfg["features.use_camera_info"])
-        if self.camera is None:
-            self.camera = CameraModel.from_config(cfg)
-        self.camera_source = "configured"
+        if self.camera_count is None:
+            self.camera_count = int(cfg["cameras.count"])
+        if not 1 <= self.camera_count <= MAX_CAMERAS:
+            raise ValueError(f"camera_count must be 1 .. {MAX_CAMERAS}, got {self.camera_count}")
+        if self.cameras is None:
+            self.cameras = [CameraModel.from_config(cfg, c) for c in range(self.camera_count)]
+        self.cameras = list(self.cameras)
+        if len(self.cameras) != self.camera_count:
+            raise ValueError(f"{len(self.cameras)} camera models for {self.camera_count} cameras")
+        self.camera_sources = [CONFIGURED] * self.camera_count
+
+    @property
+    def camera(self) -> CameraModel:
+        """cam0's model (the only one of a monocular configuration)."""
+        return self.cameras[0]
+
+    @camera.setter
+    def camera(self, model: CameraModel) -> None:
+        self.cameras[0] = model
+
+    @property
+    def camera_source(self) -> str:
+        """Where cam0's model came from (``camera_sources`` has every camera's)."""
+        return self.camera_sources[0]
 
     @property
     def wants_camera_info(self) -> bool:
         """Whether camera_info messages change anything (hosts subscribe only then)."""
         return bool(self.raw_pixels and self.use_camera_info)
+
+    def camera_info_topics(self) -> list[tuple[str, int]]:
+        """(relative topic, camera) of every camera_info a host should subscribe: one per
+        camera in use when camera_info changes anything, none otherwise."""
+        if not self.wants_camera_info:
+            return []
+        return [(camera_info_topic(c), c) for c in range(self.camera_count)]
 
     def _warn(self, kind: str, t_ns: int, text: str) -> None:
         last = self._last_warned.get(kind)
@@ -145,15 +188,17 @@ class InputAdapter:
         return self._guarded(self.estimator.add_features, frame, frame.t_ns)
 
     def _camera_rows(self, frame: FeatureFrame) -> FeatureFrame:
-        """The frame without the rows of other cameras (counted, warned about once)."""
-        other = frame.camera_ids != CAMERA
+        """The frame without the rows of cameras not in use (counted, warned about once)."""
+        other = frame.camera_ids >= self.camera_count
         if not np.any(other):
             return frame
         if not self.counters.features_other_camera:
             cameras = sorted({int(c) for c in frame.camera_ids[other]})
-            self.warn(f"features of camera_id {', '.join(map(str, cameras))} dropped: only "
-                      f"cam0 is calibrated and used (counted as features_other_camera; "
-                      "this warning is not repeated)")
+            used = " and ".join(f"cam{c}" for c in range(self.camera_count))
+            self.warn(f"features of camera_id {', '.join(map(str, cameras))} dropped: "
+                      f"cameras.count is {self.camera_count}, only {used} "
+                      f"{'is' if self.camera_count == 1 else 'are'} calibrated and used "
+                      "(counted as features_other_camera; this warning is not repeated)")
         self.counters.features_other_camera += int(np.count_nonzero(other))
         keep = ~other
         return FeatureFrame(frame.t_ns, frame.ids[keep], frame.xy[keep], frame.camera_ids[keep])
@@ -178,29 +223,45 @@ class InputAdapter:
             self.estimator.reset(f"internal error: {type(exc).__name__}: {first_line}")
             return []
 
-    def on_camera_info(self, msg: Any) -> None:
-        """Take the intrinsics of a sensor_msgs/CameraInfo for raw-pixel undistortion."""
+    def on_camera_info(self, msg: Any, camera: int = 0) -> None:
+        """Take the intrinsics of camera ``camera``'s sensor_msgs/CameraInfo (the host
+        knows which camera from the topic: 0 for ``cam0/camera_info``, 1 for
+        ``cam1/camera_info``) for the undistortion of that camera's raw pixels. A message
+        of a camera the configuration does not use is counted and ignored."""
+        camera = int(camera)
+        if not 0 <= camera < MAX_CAMERAS:
+            raise ValueError(f"camera {camera} is not one of the {MAX_CAMERAS} a rig may have")
         self.counters.camera_info_messages += 1
-        if not self.wants_camera_info:
+        if not self.wants_camera_info or camera >= self.camera_count:
             return
         try:
-            camera = camera_from_info(msg)
+            model = camera_from_info(msg)
         except MessageError as exc:
             self.counters.malformed_camera_info += 1
-            self._warn("camera_info", self._last_imu_ns or 0,
-                       f"camera_info ignored: {exc} ({self.counters.malformed_camera_info} "
-                       "so far); raw pixels are undistorted with the "
-                       f"{self.camera_source} intrinsics")
+            # a monocular configuration keeps the words it always had
+            whose = "" if self.camera_count == 1 else f"cam{camera} "
+            of_camera = "" if self.camera_count == 1 else f" of cam{camera}"
+            self._warn(f"camera_info {camera}", self._last_imu_ns or 0,
+                       f"{whose}camera_info ignored: {exc} "
+                       f"({self.counters.malformed_camera_info} so far); raw pixels{of_camera} "
+                       f"are undistorted with the {self.camera_sources[camera]} intrinsics")
             return
-        self.camera = camera
-        self.camera_source = "camera_info"
+        self.cameras[camera] = model
+        self.camera_sources[camera] = FROM_CAMERA_INFO
 
     def _undistort(self, parsed: ParsedFeatures) -> ParsedFeatures:
         """Replace the frame's points by the undistorted normalized coordinates of its raw
-        pixels (the u, v channels, or the points themselves); unusable results are dropped."""
+        pixels (the u, v channels, or the points themselves), each camera's rows with that
+        camera's model; unusable results are dropped. Rows of cameras not in use are left
+        as they are (``_camera_rows`` drops them)."""
         frame = parsed.frame
-        pixels = parsed.uv if parsed.uv is not None else frame.xy
-        xy = self.camera.undistort(pixels) if len(frame) else np.zeros((0, 2))
+        pixels = np.asarray(parsed.uv if parsed.uv is not None else frame.xy,
+                            dtype=float).reshape(len(frame), 2)
+        xy = np.array(frame.xy, dtype=float).reshape(len(frame), 2)
+        for camera, model in enumerate(self.cameras):
+            rows = np.flatnonzero(frame.camera_ids == camera)
+            if len(rows):
+                xy[rows] = model.undistort(pixels[rows])
         keep = np.flatnonzero(np.all(np.isfinite(xy), axis=1))
         undistorted = FeatureFrame(frame.t_ns, frame.ids[keep], xy[keep],
                                    frame.camera_ids[keep])
