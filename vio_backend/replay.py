@@ -26,13 +26,13 @@ from .eval.plots import plot_errors_with_bounds, plot_trajectory
 from .eval.report import build_metrics, format_summary, write_metrics
 from .io.bag import BagError, BagSummary, BagWriter, bag_summary, read_messages
 from .io.groundtruth import Trajectory, read_trajectory, write_tum
-from .io.inputs import InputAdapter
+from .io.inputs import InputAdapter, camera_info_topic
 from .io.messages import RosbagsTypes, odometry_msg, posestamped_to_pose
 
 TOPIC_IMU = "/imu0"
 TOPIC_FEATURES = "/cam0/features"
 TOPIC_GROUNDTRUTH = "/groundtruth"
-TOPIC_CAMERA_INFO = "/cam0/camera_info"
+TOPIC_CAMERA_INFO = "/" + camera_info_topic(0)  # and /cam1/camera_info for cam1
 TOPIC_ODOMETRY = "/vio/odometry"
 REQUIRED = {TOPIC_IMU: "sensor_msgs/msg/Imu", TOPIC_FEATURES: "sensor_msgs/msg/PointCloud"}
 
@@ -124,8 +124,11 @@ def run_replay(bag: str | Path, out_dir: str | Path, cfg: Config,
     topics: dict[str, str | None] = dict(REQUIRED)
     if reference is None and TOPIC_GROUNDTRUTH in summary.topics:
         topics[TOPIC_GROUNDTRUTH] = "geometry_msgs/msg/PoseStamped"
-    if adapter.wants_camera_info and TOPIC_CAMERA_INFO in summary.topics:
-        topics[TOPIC_CAMERA_INFO] = "sensor_msgs/msg/CameraInfo"
+    # each camera's own camera_info (cameras.count of them, with raw pixels only), and
+    # which camera a message on it belongs to
+    camera_info = {"/" + topic: camera for topic, camera in adapter.camera_info_topics()
+                   if "/" + topic in summary.topics}
+    topics.update({topic: "sensor_msgs/msg/CameraInfo" for topic in camera_info})
     progress = Progress(summary.duration_s, stream)
     t_first: int | None = None
     error = None
@@ -137,8 +140,8 @@ def run_replay(bag: str | Path, out_dir: str | Path, cfg: Config,
                 outputs += adapter.on_imu(msg)
             elif topic == TOPIC_FEATURES:
                 outputs += adapter.on_features(msg)
-            elif topic == TOPIC_CAMERA_INFO:
-                adapter.on_camera_info(msg)
+            elif topic in camera_info:
+                adapter.on_camera_info(msg, camera_info[topic])
             else:
                 pose = posestamped_to_pose(msg)
                 gt_rows.append((pose.t_ns, pose.position, pose.quat_xyzw))
@@ -162,6 +165,7 @@ def _final_state(estimator: Estimator, adapter: InputAdapter) -> dict[str, Any]:
     state: dict[str, Any] = {"state": estimator.state.value, "reason": estimator.reason,
                              "estimator": asdict(estimator.stats),
                              "inputs": asdict(adapter.counters),
+                             "camera_sources": list(adapter.camera_sources),
                              "imu_buffer": asdict(estimator.imu.counters)}
     info = estimator.init_info
     # metrics.json keeps null for a non-finite number only: a figure that does not apply
