@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 from rosbags.typesys import Stores, get_typestore
 
+from vio_backend.core.camera import CameraModel
 from vio_backend.core.config import Config
 from vio_backend.core.covariance import ROS_FROM_GTSAM, odometry_covariances
 from vio_backend.core.estimator import Estimator
@@ -334,3 +335,47 @@ def test_window_size_is_the_fixed_lag_window(messages):
     values = dict(logic.report().values)
     assert values["backend"] == "fixed_lag"
     assert 0 < int(values["window_size"]) < int(values["keyframes"])
+
+
+def test_stereo_camera_info_is_subscribed_and_routed_per_camera(messages):
+    """With cameras.count 2 and raw pixels the node subscribes cam1/camera_info too; a
+    message on it replaces cam1's model only, and diagnostics say where each came from."""
+    stereo_raw = {"cameras.count": 2, "features.raw_pixels": True}
+    logic, _, _ = fresh(**stereo_raw)
+    assert logic.camera_info_subscriptions() == [("cam0/camera_info", 0),
+                                                 ("cam1/camera_info", 1)]
+    assert fresh(**{"features.raw_pixels": True})[0].camera_info_subscriptions() == \
+        [("cam0/camera_info", 0)]
+    assert fresh(**{"cameras.count": 2})[0].camera_info_subscriptions() == []
+    assert fresh(**stereo_raw, **{"features.use_camera_info": False})[0] \
+        .camera_info_subscriptions() == []
+
+    frames: list = []
+    add_features = logic.estimator.add_features
+    logic.estimator.add_features = lambda f: frames.append(f) or add_features(f)
+    info0 = next(msg for _, _, _, msg in read_messages(BUNDLED, ["/cam0/camera_info"]))
+    cam1 = CameraModel.from_config(logic.cfg, 1)
+    other1 = CameraModel(cam1.K * [[1.1], [1.1], [1.0]], "radtan", cam1.coefficients,
+                         cam1.resolution)
+    logic.on_camera_info(serializable(info0), 0)
+    logic.on_camera_info(serializable(m.camera_info_msg(TYPES, other1, 0, "cam1")), 1)
+    values = dict(logic.report().values)
+    assert (values["cam0_intrinsics"], values["cam1_intrinsics"]) == ("camera_info",) * 2
+    assert logic.adapter.counters.camera_info_messages == 2
+
+    # a stereo pair: every cam0 row again as cam1, with the same pixels
+    cloud = next(msg for topic, msg in messages if topic == "/cam0/features")
+    parsed = m.features_from_msg(cloud)
+    n = len(parsed.frame)
+    pair = m.FeatureFrame(parsed.frame.t_ns, np.r_[parsed.frame.ids, parsed.frame.ids],
+                          np.r_[parsed.frame.xy, parsed.frame.xy], np.repeat([0, 1], n))
+    logic.on_features(serializable(m.features_to_msg(TYPES, pair,
+                                                     uv=np.r_[parsed.uv, parsed.uv])))
+    (frame,) = frames
+    assert frame.camera_ids.tolist() == [0] * n + [1] * n
+    uv = parsed.uv.astype(np.float32).astype(float)
+    assert np.allclose(frame.xy[:n], m.camera_from_info(info0).undistort(uv), atol=1e-12)
+    assert np.allclose(frame.xy[n:], other1.undistort(uv), atol=1e-12)
+    assert values["features_other_camera"] == "0"
+    mono = dict(fresh()[0].report().values)
+    assert mono["cam0_intrinsics"] == "configured" and "cam1_intrinsics" not in mono

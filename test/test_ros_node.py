@@ -59,3 +59,19 @@ def test_main_exits_non_zero_on_bad_configuration():
     code = main(["vio_node", "--ros-args", "-p", "backend:=ekf", "-p",
                  "use_sim_time:=false", "--log-level", "fatal"])
     assert code == EXIT_BAD_CONFIGURATION
+
+
+@pytest.mark.parametrize("count, topics", [
+    (1, {"/cam0/camera_info"}), (2, {"/cam0/camera_info", "/cam1/camera_info"})])
+def test_camera_info_subscriptions_follow_the_rig(context, count, topics):
+    """With raw pixels the node subscribes each camera's camera_info (relative names,
+    resolved here without a namespace); without raw pixels none."""
+    for raw, expected in ((True, topics), (False, set())):
+        node = VioNode(context=context, parameter_overrides=[
+            Parameter("cameras.count", value=count), Parameter("features.raw_pixels", value=raw)])
+        try:
+            subscribed = {s.topic_name for s in node.subscriptions}
+            assert {"/imu0", "/cam0/features"} <= subscribed
+            assert {t for t in subscribed if t.endswith("camera_info")} == expected
+        finally:
+            node.destroy_node()

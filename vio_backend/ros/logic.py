@@ -214,8 +214,16 @@ class NodeLogic:
                 self.warn(f"caught up with the inputs ({lag:.2f} s behind): effort level "
                           f"{level}{' (full effort)' if level == 0 else ''}")
 
-    def on_camera_info(self, msg: Any) -> None:
-        self.adapter.on_camera_info(msg)
+    def camera_info_subscriptions(self) -> list[tuple[str, int]]:
+        """(relative topic, camera) of the camera_info topics the node subscribes:
+        ``cam0/camera_info`` (and ``cam1/camera_info`` with ``cameras.count`` 2) when raw
+        pixels are undistorted with camera_info, none otherwise."""
+        return self.adapter.camera_info_topics()
+
+    def on_camera_info(self, msg: Any, camera: int = 0) -> None:
+        """One sensor_msgs/CameraInfo of camera ``camera`` (0 from ``cam0/camera_info``, 1
+        from ``cam1/camera_info``)."""
+        self.adapter.on_camera_info(msg, camera)
 
     def reset(self, reason: str) -> Publications:
         """Forget everything and wait for rest again (the ``~/reset`` service)."""
@@ -348,6 +356,9 @@ class NodeLogic:
             ("feature_messages_malformed", inputs.malformed_feature_messages),
             ("features_dropped", inputs.dropped_features),
             ("features_other_camera", inputs.features_other_camera),
+            # where each camera's intrinsics for raw pixels came from: configured, camera_info
+            *((f"cam{c}_intrinsics", source)
+              for c, source in enumerate(self.adapter.camera_sources)),
             ("estimator_exceptions", inputs.estimator_exceptions),
             ("time_jumps", inputs.time_jumps),
             ("middleware_messages_lost", self.middleware.messages_lost),

@@ -34,8 +34,9 @@ during a solve, which a 1 Hz diagnostics timer and a reset service do not need.
 
 Topics (relative names, so ``namespace`` and remapping apply): subscribes ``imu0``
 (sensor_msgs/Imu) and ``cam0/features`` (sensor_msgs/PointCloud) with best-effort QoS,
-which matches reliable and best-effort publishers alike, and ``cam0/camera_info`` when
-raw-pixel tracks are undistorted with it; publishes ``vio/odometry`` (keyframes),
+which matches reliable and best-effort publishers alike, and ``cam0/camera_info`` (with
+``cameras.count`` 2 also ``cam1/camera_info``, for cam1's rows) when raw-pixel tracks are
+undistorted with it; publishes ``vio/odometry`` (keyframes),
 ``vio/imu_odometry`` (every IMU sample), ``vio/path``, ``/tf`` (odom -> base_link, at IMU
 rate), ``/tf_static`` (base_link -> imu frame, identity: base_link is the IMU frame; EuRoC's
 IMU has x pointing up, so base_link does too) and ``/diagnostics`` (1 Hz of wall time, so it
@@ -106,9 +107,10 @@ class VioNode(Node):
                                 durability=DurabilityPolicy.VOLATILE)
         self._subscribe(Imu, "imu0", self._on_imu, sensor_qos)
         self._subscribe(PointCloud, "cam0/features", self._on_features, sensor_qos)
-        if self.logic.adapter.wants_camera_info:
-            info_qos = QoSProfile(depth=5, reliability=ReliabilityPolicy.BEST_EFFORT)
-            self._subscribe(CameraInfo, "cam0/camera_info", self.logic.on_camera_info, info_qos)
+        # cam0/camera_info, and cam1/camera_info for a stereo rig, each routed to its camera
+        info_qos = QoSProfile(depth=5, reliability=ReliabilityPolicy.BEST_EFFORT)
+        for topic, camera in self.logic.camera_info_subscriptions():
+            self._subscribe(CameraInfo, topic, self._camera_info_callback(camera), info_qos)
 
         self.odometry_pub = self.create_publisher(Odometry, "vio/odometry", OUTPUT_QOS)
         self.imu_odometry_pub = self.create_publisher(Odometry, "vio/imu_odometry", OUTPUT_QOS)
@@ -128,7 +130,8 @@ class VioNode(Node):
         self.get_logger().info(
             f"backend {cfg['backend']}, input queue depth {self.logic.queue_depth} "
             f"({cfg['imu.rate_hz']:.0f} Hz x {cfg['node.max_solve_s']} s x "
-            f"{cfg['node.queue_margin']}), raw pixels {cfg['features.raw_pixels']}")
+            f"{cfg['node.queue_margin']}), cameras {cfg['cameras.count']}, raw pixels "
+            f"{cfg['features.raw_pixels']}")
 
     # ------------------------------------------------------------------ parameters
     def _declare_parameters(self) -> Config:
@@ -173,6 +176,11 @@ class VioNode(Node):
 
     def _on_features(self, msg: PointCloud) -> None:
         self._publish(self.logic.on_features(msg, self.get_clock().now().nanoseconds))
+
+    def _camera_info_callback(self, camera: int) -> Callable[[CameraInfo], None]:
+        def on_camera_info(msg: CameraInfo) -> None:
+            self.logic.on_camera_info(msg, camera)
+        return on_camera_info
 
     def _on_reset(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
         self.get_logger().warning("reset requested: the estimator starts again from rest or motion")
