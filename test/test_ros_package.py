@@ -63,7 +63,7 @@ def test_launch_file_arguments():
     declared = {node.args[0].value for node in ast.walk(tree)
                 if isinstance(node, ast.Call) and getattr(node.func, "id", "") ==
                 "DeclareLaunchArgument"}
-    assert {"config", "use_sim_time", "namespace", "backend", "bag", "rate",
+    assert {"config", "stereo", "use_sim_time", "namespace", "backend", "bag", "rate",
             "exit_on_bag_end"} <= declared
     assert "get_package_share_directory" in path.read_text()
     assert "generate_launch_description" in {n.name for n in tree.body
@@ -120,7 +120,8 @@ def stand_in_launch_modules(arguments: dict[str, str]) -> dict[str, types.Module
     return {
         "ament_index_python": module("ament_index_python"),
         "ament_index_python.packages": module(
-            "ament_index_python.packages", get_package_share_directory=lambda _: "/share"),
+            # the source tree stands in for the installed share directory
+            "ament_index_python.packages", get_package_share_directory=lambda _: str(REPO)),
         "launch": module("launch", LaunchDescription=recorder("LaunchDescription")),
         "launch.actions": module("launch.actions", **{n: recorder(n) for n in names}),
         "launch.event_handlers": module("launch.event_handlers",
@@ -135,7 +136,7 @@ def stand_in_launch_modules(arguments: dict[str, str]) -> dict[str, types.Module
 
 def launch_actions(monkeypatch: pytest.MonkeyPatch, **given: str) -> list[Any]:
     """What the launch file's setup returns for the given arguments (others default)."""
-    arguments = {"config": str(REPO / "config" / "euroc.yaml"), "namespace": "",
+    arguments = {"config": "", "stereo": "false", "namespace": "",
                  "backend": "", "bag": "", "rate": "1.0", "use_sim_time": "false",
                  "exit_on_bag_end": "true", **given}
     for name, mod in stand_in_launch_modules(arguments).items():
@@ -163,3 +164,29 @@ def test_with_a_bag_the_launch_ends_when_the_player_exits(monkeypatch):
 def test_without_a_bag_or_when_asked_the_launch_goes_on(monkeypatch, given):
     actions = launch_actions(monkeypatch, **given)
     assert [type(a).__name__ for a in actions] == ["Node"] * (2 if given else 1)
+
+
+def node_parameters(actions: list[Any]) -> dict[str, Any]:
+    (node,) = [a for a in actions if a.kwargs.get("executable") == "vio_node"]
+    return node.kwargs["parameters"][0]
+
+
+@pytest.mark.parametrize("given, cameras", [
+    ({}, 1),
+    ({"stereo": "true"}, 2),
+    ({"stereo": "True", "config": str(REPO / "config" / "euroc_stereo.yaml")}, 2),
+    ({"config": str(REPO / "config" / "euroc_stereo.yaml")}, 2),  # the file decides
+    ({"stereo": "false", "config": str(REPO / "config" / "euroc.yaml")}, 1),
+])
+def test_the_stereo_argument_selects_the_stereo_configuration(monkeypatch, given, cameras):
+    parameters = node_parameters(launch_actions(monkeypatch, **given))
+    assert parameters["cameras.count"] == cameras
+    if cameras == 2:
+        assert len(parameters["camera1.T_BC"]) == 16
+
+
+def test_stereo_with_a_monocular_configuration_is_refused(monkeypatch):
+    mono = str(REPO / "config" / "euroc.yaml")
+    with pytest.raises(RuntimeError, match="cameras.count 1"):
+        launch_actions(monkeypatch, stereo="true", config=mono)
+
