@@ -252,8 +252,9 @@ PARAMETERS: tuple[ParamSpec, ...] = (
     _p("features.raw_pixels", False, "Feature tracks carry raw (distorted) pixels: their u, v "
        "channels (or, without those, the points' x, y) are undistorted with the camera model "
        "instead of reading the points as normalized coordinates."),
-    _p("features.use_camera_info", True, "With raw pixels: undistort with the intrinsics of the "
-       "newest camera_info message (until one arrives, and when false: the camera.* parameters)."),
+    _p("features.use_camera_info", True, "With raw pixels: undistort each camera's rows with "
+       "the intrinsics of its newest camera_info message (camN/camera_info; until one "
+       "arrives, and when false: the camera.* or camera1.* parameters)."),
     _p("features.n_cams", 1, "Cameras encoded in the id channel of unnamed 5-channel (VINS-Mono) "
        "messages: id = feature_id * n_cams + camera.", min=1, max=16),
     # --- ROS 2 node: input queues and outputs ---
