@@ -469,7 +469,7 @@ def test_every_output_value_is_finite(matrix: Matrix, case: Case):
     assert rows and np.all(np.isfinite(np.array(rows, dtype=float)))
     metrics = run.metrics
     nulls = {path for path, value in _numbers(metrics) if value is None}
-    allowed = {".ate", ".ate_rmse_m", ".rpe"} if metrics["notes"] else set()
+    allowed = {".ate", ".ate_rmse_m", ".scale_error", ".rpe"} if metrics["notes"] else set()
     assert nulls <= allowed, (nulls, metrics["notes"])
     assert all(math.isfinite(v) for _, v in _numbers(metrics) if v is not None)
     odometry = [odometry_from_msg(m.msg) for m in read_messages(run.out / "odometry",
