@@ -11,11 +11,17 @@ messages (:func:`recording_messages`) :func:`write_stream` turns into a rosbag2 
 - ``/tf_static`` (imu0 -> cam0 = T_BC) once at the start, latched,
 - ``/groundtruth`` geometry_msgs/PoseStamped (body pose in ``world``) at the GT rate.
 
+With stereo (a :class:`StereoParams`), cam1's rows join cam0's in the same
+``/cam0/features`` message (``camera_id`` 1, VINS-Fusion), ``/cam1/camera_info`` (frame
+``cam1``) follows ``/cam0/camera_info`` and ``/tf_static`` also holds imu0 -> cam1.
+
 Randomness comes from one seed, split into independent streams for the landmarks, the
-tracks and the IMU noise, so changing one option does not reshuffle the others.
+tracks, the IMU noise and cam1's matches, so changing one option does not reshuffle the
+others (and a stereo recording's cam0 rows are those of the monocular one).
 """
 from __future__ import annotations
 
+import dataclasses
 import heapq
 from dataclasses import dataclass
 from pathlib import Path
@@ -30,7 +36,7 @@ from ..io import euroc
 from ..io import messages as msgs
 from ..io.bag import BagError, BagWriter, bag_summary, read_logged
 from ..io.groundtruth import Trajectory
-from .features import SyntheticFrame, TrackParams, synthesize_tracks
+from .features import StereoParams, SyntheticFrame, TrackParams, add_cam1, synthesize_tracks
 from .imu import DEFAULT_ACC_BIAS, DEFAULT_GYRO_BIAS, ImuNoise, synthesize_imu
 from .landmarks import room_landmarks, surrounding_landmarks
 from .trajectory import NS_PER_S, MotionSpec, SyntheticTrajectory, regular_stamps
@@ -40,6 +46,16 @@ TOPICS = {
     "/imu0": "sensor_msgs/msg/Imu",
     "/cam0/features": "sensor_msgs/msg/PointCloud",
     "/cam0/camera_info": "sensor_msgs/msg/CameraInfo",
+    "/tf_static": "tf2_msgs/msg/TFMessage",
+    "/groundtruth": "geometry_msgs/msg/PoseStamped",
+}
+CAM1_INFO = "/cam1/camera_info"
+# The topics of a stereo bag: TOPICS with cam1's camera_info after cam0's.
+STEREO_TOPICS = {
+    "/imu0": "sensor_msgs/msg/Imu",
+    "/cam0/features": "sensor_msgs/msg/PointCloud",
+    "/cam0/camera_info": "sensor_msgs/msg/CameraInfo",
+    CAM1_INFO: "sensor_msgs/msg/CameraInfo",
     "/tf_static": "tf2_msgs/msg/TFMessage",
     "/groundtruth": "geometry_msgs/msg/PoseStamped",
 }
@@ -56,26 +72,46 @@ class Recording:
     groundtruth: Trajectory
     frames: list[SyntheticFrame]
     landmarks: np.ndarray
+    stereo: bool = False
 
     @property
     def duration_s(self) -> float:
         return float(self.imu_t_ns[-1] - self.imu_t_ns[0]) / NS_PER_S
 
 
-def _streams(seed: int) -> tuple[np.random.Generator, np.random.Generator, np.random.Generator]:
-    landmarks, tracks, imu = np.random.SeedSequence(seed).spawn(3)
+def _streams(seed: int) -> tuple[np.random.Generator, np.random.Generator, np.random.Generator,
+                                  np.random.Generator]:
+    """Landmarks, tracks, IMU noise and cam1's matches. A SeedSequence's children depend on
+    their index only, so the fourth (stereo) leaves the first three as they were."""
+    landmarks, tracks, imu, stereo = np.random.SeedSequence(seed).spawn(4)
     return (np.random.default_rng(landmarks), np.random.default_rng(tracks),
-            np.random.default_rng(imu))
+            np.random.default_rng(imu), np.random.default_rng(stereo))
+
+
+def stereo_rng(seed: int) -> np.random.Generator:
+    """The random stream of cam1's matches for ``seed`` (the one a recording uses)."""
+    return _streams(seed)[3]
+
+
+def _with_cam1(frames: list[SyntheticFrame], landmarks: np.ndarray, R_WB: np.ndarray,
+               p_WB: np.ndarray, cfg: Any, params: TrackParams, stereo: StereoParams | None,
+               rng: np.random.Generator) -> list[SyntheticFrame]:
+    if stereo is None:
+        return frames
+    return list(add_cam1(frames, landmarks, R_WB, p_WB, CameraModel.from_config(cfg, camera=1),
+                         cfg.camera_T_BC(1), params, stereo, rng))
 
 
 def euroc_recording(folder: str | Path, cfg: Any, params: TrackParams, seed: int,
                     start_offset_s: float = 0.0, duration_s: float | None = None,
-                    landmark_density_per_m2: float = 6.0) -> Recording:
+                    landmark_density_per_m2: float = 6.0, *,
+                    stereo: StereoParams | None = None) -> Recording:
     """Real IMU and ground truth of an EuRoC sequence, with synthesized tracks.
 
     The segment starts ``start_offset_s`` after the first ground-truth pose and lasts
     ``duration_s`` (default: to the end), cut to the span where both IMU and ground truth
-    exist. Image stamps come from cam0/data.csv, or a 20 Hz grid without it.
+    exist. Image stamps come from cam0/data.csv, or a 20 Hz grid without it. With
+    ``stereo``, cam1 (the configuration's ``camera1.*``) sees the same landmarks.
     """
     t_imu, gyro, acc = euroc.read_imu(folder)
     gt = euroc.read_groundtruth(folder)
@@ -95,27 +131,33 @@ def euroc_recording(folder: str | Path, cfg: Any, params: TrackParams, seed: int
     stamps = stamps[(stamps >= segment.t_ns[0]) & (stamps <= segment.t_ns[-1])]
     poses = segment.interpolate(stamps)
 
-    rng_landmarks, rng_tracks, _ = _streams(seed)
+    rng_landmarks, rng_tracks, _, rng_stereo = _streams(seed)
     landmarks = surrounding_landmarks(segment.positions, rng_landmarks,
                                       density_per_m2=landmark_density_per_m2)
-    frames = list(synthesize_tracks(landmarks, stamps, poses.rotations(), poses.positions,
+    R_WB = poses.rotations()
+    frames = list(synthesize_tracks(landmarks, stamps, R_WB, poses.positions,
                                     CameraModel.from_config(cfg), cfg.T_BC, params, rng_tracks))
-    return Recording(t_imu[keep], gyro[keep], acc[keep], segment, frames, landmarks)
+    frames = _with_cam1(frames, landmarks, R_WB, poses.positions, cfg, params, stereo,
+                        rng_stereo)
+    return Recording(t_imu[keep], gyro[keep], acc[keep], segment, frames, landmarks,
+                     stereo is not None)
 
 
 def synthetic_recording(cfg: Any, params: TrackParams, seed: int, duration_s: float = 60.0,
                         spec: MotionSpec = MotionSpec(), imu_noise: bool = True,
                         gyro_bias: tuple[float, float, float] = DEFAULT_GYRO_BIAS,
                         acc_bias: tuple[float, float, float] = DEFAULT_ACC_BIAS,
-                        landmark_density_per_m2: float = 8.0) -> Recording:
+                        landmark_density_per_m2: float = 8.0, *,
+                        stereo: StereoParams | None = None) -> Recording:
     """A fully synthetic recording in a 10 m x 10 m x 4 m room. The ground truth (at the
-    IMU rate) also carries the true velocity and biases."""
+    IMU rate) also carries the true velocity and biases. With ``stereo``, cam1 (the
+    configuration's ``camera1.*``) sees the same landmarks."""
     if duration_s <= 0:
         raise ValueError(f"duration must be > 0 s, got {duration_s}")
     trajectory = SyntheticTrajectory(spec)
     t0 = trajectory.t0_ns
     t_end = t0 + round(duration_s * NS_PER_S)
-    rng_landmarks, rng_tracks, rng_imu = _streams(seed)
+    rng_landmarks, rng_tracks, rng_imu, rng_stereo = _streams(seed)
     noise = ImuNoise.from_config(cfg) if imu_noise else ImuNoise.none()
     imu = synthesize_imu(trajectory, regular_stamps(t0, t_end, cfg["imu.rate_hz"]), noise,
                          rng_imu, gyro_bias, acc_bias, cfg["imu.gravity"])
@@ -128,7 +170,9 @@ def synthetic_recording(cfg: Any, params: TrackParams, seed: int, duration_s: fl
     landmarks = room_landmarks(rng_landmarks, density_per_m2=landmark_density_per_m2)
     frames = list(synthesize_tracks(landmarks, stamps, at_images.R_WB, at_images.p_W,
                                     CameraModel.from_config(cfg), cfg.T_BC, params, rng_tracks))
-    return Recording(imu.t_ns, imu.gyro, imu.acc, gt, frames, landmarks)
+    frames = _with_cam1(frames, landmarks, at_images.R_WB, at_images.p_W, cfg, params, stereo,
+                        rng_stereo)
+    return Recording(imu.t_ns, imu.gyro, imu.acc, gt, frames, landmarks, stereo is not None)
 
 
 class StreamMessage(NamedTuple):
@@ -147,6 +191,7 @@ def recording_messages(recording: Recording, cfg: Any,
     """Every message of the recording in log-time order (log time = stamp): /tf_static
     first, then the timed topics merged (an image after the IMU sample of its stamp)."""
     camera = CameraModel.from_config(cfg)
+    camera1 = CameraModel.from_config(cfg, camera=1) if recording.stereo else None
 
     def imu() -> Iterator[tuple[int, int, str, Any]]:
         for t, g, a in zip(recording.imu_t_ns, recording.imu_gyro, recording.imu_acc):
@@ -156,6 +201,9 @@ def recording_messages(recording: Recording, cfg: Any,
         for frame in recording.frames:
             yield frame.t_ns, 1, "/cam0/camera_info", msgs.camera_info_msg(types, camera,
                                                                           frame.t_ns)
+            if camera1 is not None:
+                yield frame.t_ns, 1, CAM1_INFO, msgs.camera_info_msg(types, camera1, frame.t_ns,
+                                                                     frame_id="cam1")
             yield frame.t_ns, 2, "/cam0/features", msgs.features_to_msg(
                 types, frame.to_feature_frame(), uv=frame.uv, velocities=frame.velocity)
 
@@ -166,16 +214,27 @@ def recording_messages(recording: Recording, cfg: Any,
 
     first = int(min(recording.imu_t_ns[0], recording.groundtruth.t_ns[0],
                     recording.frames[0].t_ns if recording.frames else recording.imu_t_ns[0]))
-    stream = [StreamMessage("/tf_static", first, msgs.tf_static_msg(types, cfg.T_BC, first))]
+    tf = msgs.tf_static_msg(types, cfg.T_BC, first)
+    if recording.stereo:
+        tf = with_cam1_transform(tf, types, cfg.camera_T_BC(1), first)
+    stream = [StreamMessage("/tf_static", first, tf)]
     stream += [StreamMessage(topic, t, message) for t, _, topic, message
                in heapq.merge(imu(), images(), groundtruth(), key=lambda item: item[:2])]
     return stream
 
 
+def with_cam1_transform(tf: Any, types: msgs.MessageTypes, T_BC1: np.ndarray,
+                        t_ns: int) -> Any:
+    """A /tf_static message with imu0 -> cam1 added to its transforms (one latched message
+    holds them all: a later one would replace it for late subscribers)."""
+    extra = msgs.tf_static_msg(types, T_BC1, t_ns, child="cam1")
+    return dataclasses.replace(tf, transforms=[*tf.transforms, *extra.transforms])
+
+
 def bag_stream(path: str | Path, start_offset_s: float = 0.0,
                duration_s: float | None = None) -> tuple[dict[str, str], list[StreamMessage]]:
-    """The EuRoC-style topics of an existing bag (those of :data:`TOPICS` it has, with
-    their types) and its messages in log order, cut to ``duration_s`` from
+    """The EuRoC-style topics of an existing bag (those of :data:`STEREO_TOPICS` it has,
+    with their types) and its messages in log order, cut to ``duration_s`` from
     ``start_offset_s`` after its first message (default: to the end).
 
     Latched /tf_static messages from before the cut are kept, logged at the cut's start:
@@ -184,7 +243,8 @@ def bag_stream(path: str | Path, start_offset_s: float = 0.0,
     outside it.
     """
     summary = bag_summary(path)
-    topics = {name: info.msgtype for name, info in summary.topics.items() if name in TOPICS}
+    topics = {name: info.msgtype for name, info in summary.topics.items()
+              if name in STEREO_TOPICS}
     if not topics:
         raise BagError(f"{path}: none of the topics {', '.join(TOPICS)} is in the bag")
     start = summary.start_ns + round(start_offset_s * NS_PER_S)
@@ -193,7 +253,7 @@ def bag_stream(path: str | Path, start_offset_s: float = 0.0,
         raise ValueError(f"{path}: --start-offset {start_offset_s:g} s is past the bag's end "
                          f"({summary.duration_s:.1f} s)")
     stream: list[StreamMessage] = []
-    for item in read_logged(path, {name: TOPICS[name] for name in topics}):
+    for item in read_logged(path, {name: STEREO_TOPICS[name] for name in topics}):
         if end is not None and item.log_ns > end:
             break
         if item.log_ns >= start:

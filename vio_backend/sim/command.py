@@ -6,6 +6,11 @@ command line only has to wire them in. Bad input ends with exit code 2 (the comm
 
 ``--fault`` (repeatable) damages the bag on purpose, for robustness tests (``faults.py``);
 what was done is recorded in ``faults.json`` inside the bag directory.
+
+``--stereo`` adds cam1 (the configuration's ``camera1.*``) as a VINS-Fusion stereo front-end
+would: the cam0 tracks matched into cam1, the same id with ``camera_id`` 1 in the same
+message (``features.py``; for ``--from-bag``, ``stereo.py``). The cam0 rows stay those of
+the monocular bag of the same seed.
 """
 from __future__ import annotations
 
@@ -17,20 +22,23 @@ from pathlib import Path
 
 import numpy as np
 
-from ..core.camera import CameraModel
 from ..core.config import Config, ConfigError, load_config
 from ..io.bag import BagError
 from ..io.messages import RosbagsTypes
-from .bag_maker import (TOPICS, Recording, StreamMessage, bag_stream, euroc_recording,
-                        recording_messages, synthetic_recording, write_stream)
+from .bag_maker import (STEREO_TOPICS, TOPICS, Recording, StreamMessage, bag_stream,
+                        euroc_recording, recording_messages, stereo_rng, synthetic_recording,
+                        write_stream)
 from .faults import (FaultContext, FaultSpec, apply_file_faults, apply_stream_faults,
                      describe_faults, parse_fault, write_fault_record)
-from .features import TrackParams
+from .features import StereoParams, TrackParams
+from .stereo import Cam1Summary, add_cam1_to_stream
 from .imu import DEFAULT_ACC_BIAS, DEFAULT_GYRO_BIAS
 from .trajectory import MotionSpec, flight
 
 PROG = "vio-backend simulate"
 EXIT_UNUSABLE = 2
+DEFAULT_UNMATCHED = 0.1
+MIN_BASELINE_M = 1e-3
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -65,6 +73,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "loss (default 30)")
     parser.add_argument("--pixel-noise", type=float, default=1.0, metavar="PX",
                         help="synthetic, EuRoC: measurement noise sigma [px] (default 1)")
+    parser.add_argument("--stereo", action="store_true",
+                        help="also cam1 (camera1.* of the configuration): every cam0 track "
+                             "that cam1 sees is reported again with the same id and "
+                             "camera_id 1, with noise and outliers of its own (--pixel-noise, "
+                             "--outlier-fraction; with --from-bag they apply to cam1 only)")
+    parser.add_argument("--stereo-unmatched", type=float, metavar="F",
+                        help=f"with --stereo: fraction of the features visible in cam1 whose "
+                             f"left-right match fails in an image (no cam1 row; default "
+                             f"{DEFAULT_UNMATCHED:g})")
     parser.add_argument("--imu-noise", action=argparse.BooleanOptionalAction, default=True,
                         help="synthetic: IMU white noise and bias random walk (default on)")
     parser.add_argument("--gyro-bias", type=float, nargs=3, default=DEFAULT_GYRO_BIAS,
@@ -100,10 +117,25 @@ def _fault_argument(text: str) -> FaultSpec:
         raise argparse.ArgumentTypeError(str(exc)) from None
 
 
-def _record(args: argparse.Namespace, cfg: object, params: TrackParams) -> Recording:
+def _stereo(args: argparse.Namespace, cfg: Config) -> StereoParams | None:
+    """The stereo matching asked for, or None without --stereo."""
+    if not args.stereo:
+        if args.stereo_unmatched is not None:
+            raise ValueError("--stereo-unmatched needs --stereo")
+        return None
+    baseline = np.linalg.norm(cfg.camera_T_BC(1)[:3, 3] - cfg.T_BC[:3, 3])
+    if baseline < MIN_BASELINE_M:
+        raise ValueError(f"--stereo: camera1.T_BC puts cam1 {baseline * 1e3:.2g} mm from cam0; "
+                         "a stereo rig needs a baseline")
+    return StereoParams(DEFAULT_UNMATCHED if args.stereo_unmatched is None
+                        else args.stereo_unmatched)
+
+
+def _record(args: argparse.Namespace, cfg: object, params: TrackParams,
+            stereo: StereoParams | None) -> Recording:
     if args.euroc is not None:
         return euroc_recording(args.euroc, cfg, params, args.seed, args.start_offset,
-                               args.duration)
+                               args.duration, stereo=stereo)
     if args.moving_start and args.static_start != MotionSpec().static_s:
         raise ValueError("--moving-start and --static-start exclude each other")
     if args.speed_scale <= 0 or args.rotation_scale < 0:
@@ -113,7 +145,8 @@ def _record(args: argparse.Namespace, cfg: object, params: TrackParams) -> Recor
                    rest=None if args.rest is None else (args.rest[0], args.rest[1]))
     return synthetic_recording(cfg, params, args.seed,
                                60.0 if args.duration is None else args.duration, spec,
-                               args.imu_noise, tuple(args.gyro_bias), tuple(args.acc_bias))
+                               args.imu_noise, tuple(args.gyro_bias), tuple(args.acc_bias),
+                               stereo=stereo)
 
 
 def _prepare_output(out: Path, overwrite: bool) -> None:
@@ -127,30 +160,47 @@ def _prepare_output(out: Path, overwrite: bool) -> None:
 
 
 def _source(args: argparse.Namespace, cfg: Config
-            ) -> tuple[dict[str, str], list[StreamMessage], Recording | None]:
-    """Topics and messages of the requested source (and the recording behind them)."""
+            ) -> tuple[dict[str, str], list[StreamMessage], Recording | Cam1Summary | None]:
+    """Topics and messages of the requested source (and the recording behind them, or for
+    a bag given cam1 rows what was added)."""
+    stereo = _stereo(args, cfg)
     if args.from_bag is not None:
         topics, stream = bag_stream(args.from_bag, args.start_offset, args.duration)
-        return topics, stream, None
+        if stereo is None:
+            return topics, stream, None
+        params = TrackParams(pixel_noise=args.pixel_noise,
+                             outlier_fraction=args.outlier_fraction)
+        return add_cam1_to_stream(topics, stream, cfg, params, stereo, stereo_rng(args.seed),
+                                  RosbagsTypes())
     params = TrackParams(args.features_per_frame, args.track_lifetime, args.pixel_noise,
                          args.outlier_fraction)
-    recording = _record(args, cfg, params)
-    return dict(TOPICS), recording_messages(recording, cfg, RosbagsTypes()), recording
+    recording = _record(args, cfg, params, stereo)
+    topics = STEREO_TOPICS if recording.stereo else TOPICS
+    return dict(topics), recording_messages(recording, cfg, RosbagsTypes()), recording
 
 
 def _summary(args: argparse.Namespace, stream: list[StreamMessage], counts: dict[str, int],
-             recording: Recording | None, faults: list[FaultSpec]) -> str:
+             source: Recording | Cam1Summary | None, faults: list[FaultSpec]) -> str:
     size_mb = sum(p.stat().st_size for p in args.out.rglob("*") if p.is_file()) / 1e6
     duration = (stream[-1].log_ns - stream[0].log_ns) / 1e9 if stream else 0.0
     text = f"wrote {args.out}: {duration:.1f} s, {counts.get('/imu0', 0)} IMU, "
-    if recording is not None:
-        tracks = np.array([len(f) for f in recording.frames])
-        outliers = sum(int(f.outlier.sum()) for f in recording.frames)
+    if isinstance(source, Recording):
+        cam0 = [f.of_camera(0) for f in source.frames]
+        tracks = np.array([len(f) for f in cam0])
+        outliers = sum(int(f.outlier.sum()) for f in cam0)
         text += (f"{counts['/cam0/features']} feature frames "
                  f"({tracks.mean() if len(tracks) else 0:.1f} tracks/frame, "
                  f"{outliers / max(int(tracks.sum()), 1):.1%} outliers), ")
+        if source.stereo:
+            cam1 = [f.of_camera(1) for f in source.frames]
+            rows = np.array([len(f) for f in cam1])
+            text += (f"cam1 {rows.mean() if len(rows) else 0:.1f} rows/frame "
+                     f"({int(rows.sum()) / max(int(tracks.sum()), 1):.1%} of the tracks), ")
     else:
         text += f"{counts.get('/cam0/features', 0)} feature frames, "
+        if isinstance(source, Cam1Summary):
+            text += (f"cam1 {source.rows} rows ({source.tracks} of {source.of} tracks "
+                     "triangulated), ")
     text += f"{counts.get('/groundtruth', 0)} ground-truth poses, {size_mb:.1f} MB"
     if faults:
         text += f"; faults: {', '.join(f.name for f in faults)}"
@@ -165,7 +215,7 @@ def run(args: argparse.Namespace) -> int:
             raise ValueError(f"--duration must be > 0, got {args.duration}")
         _prepare_output(args.out, args.overwrite)
         topics, stream, recording = _source(args, cfg)
-        context = FaultContext(RosbagsTypes(), CameraModel.from_config(cfg), stream[0].log_ns)
+        context = FaultContext.from_config(RosbagsTypes(), cfg, stream[0].log_ns)
         stream, records = apply_stream_faults(stream, args.fault, context, args.seed)
     except (ValueError, ConfigError, BagError) as exc:
         print(f"{PROG}: error: {exc}", file=sys.stderr)

@@ -45,11 +45,22 @@ EXTRA_CHANNEL = "response"   # a detector score, as some front-ends add
 @dataclass(frozen=True)
 class FaultContext:
     """What faults need besides the stream: message classes for new messages, the camera
-    (random pixels to normalized coordinates) and the time origin of ``start``/``at``."""
+    (random pixels to normalized coordinates), the time origin of ``start``/``at`` and, for
+    the stereo faults, cam1's model and both extrinsics (T_BC of cam0 and cam1)."""
 
     types: MessageTypes
     camera: CameraModel
     t0_ns: int
+    camera1: CameraModel | None = None
+    T_BC: np.ndarray | None = None
+    T_BC1: np.ndarray | None = None
+
+    @classmethod
+    def from_config(cls, types: MessageTypes, cfg: Any, t0_ns: int) -> "FaultContext":
+        """Both cameras of a :class:`vio_backend.core.config.Config` (``camera.*`` and
+        ``camera1.*``)."""
+        return cls(types, CameraModel.from_config(cfg), t0_ns,
+                   CameraModel.from_config(cfg, camera=1), cfg.T_BC, cfg.camera_T_BC(1))
 
 
 @dataclass(frozen=True)
