@@ -1,7 +1,7 @@
 """Stereo in the simulator (``simulate --stereo``): cam1 rows as a VINS-Fusion front-end
 reports them (same id as cam0, ``camera_id`` 1), their geometry against the truth, the
-cam0 rows left exactly as the monocular run makes them, the bag read back, and cam1 rows
-added to an existing bag (``--from-bag``)."""
+cam0 rows left exactly as the monocular run makes them, the stereo faults, the bag read
+back, and cam1 rows added to an existing bag (``--from-bag``)."""
 from __future__ import annotations
 
 import argparse
@@ -20,6 +20,7 @@ from vio_backend.sim import command
 from vio_backend.sim.bag_maker import (STEREO_TOPICS, TOPICS, Recording, StreamMessage,
                                        bag_stream, recording_messages, synthetic_recording,
                                        write_stream)
+from vio_backend.sim.faults import FaultContext, apply_stream_faults, parse_fault, stamp_of
 from vio_backend.sim.features import StereoParams, SyntheticFrame, TrackParams
 from vio_backend.sim.stereo import triangulate
 
@@ -66,6 +67,16 @@ def simulate(argv: list[str]) -> int:
     parser = argparse.ArgumentParser()
     command.add_arguments(parser)
     return command.run(parser.parse_args(argv))
+
+
+def inject(stream: list[StreamMessage], *faults: str, seed: int = 0
+           ) -> tuple[list[StreamMessage], list[dict]]:
+    ctx = FaultContext.from_config(TYPES, CFG, stream[0].log_ns)
+    return apply_stream_faults(stream, [parse_fault(f) for f in faults], ctx, seed)
+
+
+def features(stream: list[StreamMessage]) -> list[StreamMessage]:
+    return [item for item in stream if item.topic == "/cam0/features"]
 
 
 def decoded(item: StreamMessage) -> m.ParsedFeatures:
@@ -322,6 +333,115 @@ def test_bad_stereo_options(tmp_path: Path, capsys: pytest.CaptureFixture) -> No
                      str(config)]) == 2
     assert "a stereo rig needs a baseline" in capsys.readouterr().err
     assert not (tmp_path / "out").exists()
+
+
+# --------------------------------------------------------------------------- faults
+
+
+@lru_cache(maxsize=2)
+def stereo_stream() -> tuple[StreamMessage, ...]:
+    return tuple(recording_messages(recording(), CFG, TYPES))
+
+
+def test_blackout_of_one_camera_removes_only_its_rows() -> None:
+    stream = list(stereo_stream())
+    t0 = stream[0].log_ns
+    for camera in (1, 0):
+        faulty, (record,) = inject(stream, f"camera-blackout:start=1,duration=1,camera={camera}")
+        assert record["interval_s"] == [1.0, 2.0]
+        before, after = features(stream), features(faulty)
+        assert len(before) == len(after) == 81
+        assert len(faulty) == len(stream)   # no message lost, IMU and camera_info untouched
+        removed = 0
+        for a, b in zip(before, after):
+            pa, pb = decoded(a), decoded(b)
+            if 1.0 <= (stamp_of(a) - t0) / NS < 2.0:
+                assert not np.any(pb.frame.camera_ids == camera)
+                other = pa.frame.camera_ids != camera
+                np.testing.assert_array_equal(pa.frame.ids[other], pb.frame.ids)
+                np.testing.assert_array_equal(pa.frame.xy[other], pb.frame.xy)
+                np.testing.assert_array_equal(pa.uv[other], pb.uv)
+                removed += int(np.sum(~other))
+            else:
+                assert b.msg is a.msg
+        assert removed == record["removed"] > 0 and record["messages"] == 20
+    # without camera=: whole messages, as before
+    faulty, (record,) = inject(stream, "camera-blackout:start=1,duration=1")
+    assert record["removed"] == 20 and len(features(faulty)) == 61
+
+
+def test_stereo_mismatches_are_inconsistent_with_the_cam0_depth() -> None:
+    rec = recording()
+    stream = list(stereo_stream())
+    faulty, (record,) = inject(stream, "stereo-mismatches:fraction=0.1,min_px=5,max_px=40")
+    cam1_rows = sum(len(f.of_camera(1)) for f in rec.frames)
+    assert record["of"] == cam1_rows
+    assert record["rows"] + record["skipped"] == round(0.1 * cam1_rows)
+    assert record["skipped"] < 0.1 * record["rows"]
+    T_C1C0 = np.linalg.inv(T_BC1) @ T_BC0
+    E = _skew(T_C1C0[:3, 3]) @ T_C1C0[:3, :3]            # x1ᵀ E x0 = 0 on the epipolar line
+    changed = unchanged = 0
+    for frame, a, b in zip(rec.frames, features(stream), features(faulty)):
+        pa, pb = decoded(a), decoded(b)
+        np.testing.assert_array_equal(pa.frame.ids, pb.frame.ids)
+        np.testing.assert_array_equal(pa.frame.camera_ids, pb.frame.camera_ids)
+        moved = np.any(pa.frame.xy != pb.frame.xy, axis=1)
+        assert not np.any(moved & (pa.frame.camera_ids == 0))
+        zero = frame.of_camera(0)
+        z_true = dict(zip(zero.ids.tolist(),
+                          in_camera(rec, frame, T_BC0, zero.landmark_ids)[:, 2]))
+        xy0 = dict(zip(zero.ids.tolist(), zero.xy))
+        for j in np.flatnonzero(pb.frame.camera_ids == 1):
+            track = int(pb.frame.ids[j])
+            x0 = np.append(xy0[track], 1.0)
+            x1 = np.append(pb.frame.xy[j], 1.0)
+            assert abs(x1 @ E @ x0) < 1e-5                  # still on the epipolar line
+            depth = _stereo_depth(x0, pb.frame.xy[j], T_C1C0)
+            disparity_error = CAM1.K[0, 0] * BASELINE * abs(1 / depth - 1 / z_true[track])
+            if moved[j]:
+                assert 4.0 < disparity_error < 45.0
+                np.testing.assert_allclose(CAM1.undistort(pb.uv[j:j + 1])[0], pb.frame.xy[j],
+                                           atol=1e-5)
+                changed += 1
+            else:
+                assert disparity_error < 0.1
+                unchanged += 1
+    assert changed == record["rows"] and unchanged > 5 * changed
+
+
+def test_stereo_faults_parse_and_refuse() -> None:
+    assert parse_fault("stereo-mismatches").params == {"fraction": 0.05, "min_px": 5.0,
+                                                       "max_px": 40.0, "start": 0.0,
+                                                       "duration": None}
+    assert parse_fault("camera-blackout:start=1,duration=2,camera=1").params["camera"] == 1.0
+    for text, reason in (("camera-blackout:start=1,duration=2,camera=0.5", "camera id"),
+                         ("camera-blackout:start=1,duration=2,camera=-1", "camera id"),
+                         ("stereo-mismatches:min_px=50", "must not exceed max_px=40"),
+                         ("stereo-mismatches:max_px=0", "must be > 0")):
+        with pytest.raises(ValueError, match=reason):
+            parse_fault(text)
+
+
+def test_stereo_faults_leave_a_monocular_bag_alone() -> None:
+    mono = recording_messages(recording(unmatched=None), CFG, TYPES)
+    faulty, (mismatch, blackout) = inject(mono, "stereo-mismatches",
+                                          "camera-blackout:start=1,duration=1,camera=1")
+    assert mismatch["of"] == mismatch["rows"] == 0 and blackout["removed"] == 0
+    assert all(a.msg is b.msg for a, b in zip(mono, faulty))
+
+
+def _skew(v: np.ndarray) -> np.ndarray:
+    return np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]])
+
+
+def _stereo_depth(x0: np.ndarray, xy1: np.ndarray, T_C1C0: np.ndarray) -> float:
+    """Depth in cam0 of the point on cam0's ray x0 that cam1 sees at xy1 (least squares)."""
+    R, t = T_C1C0[:3, :3], T_C1C0[:3, 3]
+    a = R @ x0
+    # z1 · (xy1, 1) = z0 · a + t  ->  two equations in z0 after eliminating z1
+    A = a[:2] - xy1 * a[2]
+    b = xy1 * t[2] - t[:2]
+    return float(A @ b / (A @ A))
 
 
 # --------------------------------------------------------------------------- --from-bag

@@ -14,6 +14,11 @@ is reproducible and adding a fault does not change which samples another one hit
 Faults that hit a fraction of the samples or features accept ``start`` and ``duration`` to
 confine them to a window (default: the whole bag), so a test can place them after the
 estimator has started tracking.
+
+Stereo bags (cam1 rows with ``camera_id`` 1 in the cam0 message) have faults of their own:
+``camera-blackout`` with ``camera=N`` removes only that camera's rows, and
+``stereo-mismatches`` moves cam1 rows along the epipolar line (a left-right match on the
+wrong spot: the same id at another depth).
 """
 from __future__ import annotations
 
@@ -168,6 +173,14 @@ def _channel(msg: Any, name: str) -> int | None:
     return names.index(name) if name in names else None
 
 
+def camera_column(msg: Any) -> np.ndarray:
+    """The camera id of every row (0 without a ``camera_id`` channel)."""
+    index = _channel(msg, "camera_id")
+    if index is None:
+        return np.zeros(len(msg.points))
+    return np.asarray(msg.channels[index].values, dtype=float)
+
+
 def _replace_channel(msg: Any, index: int, values: np.ndarray) -> Any:
     """A copy of a cloud with channel ``index`` holding ``values``."""
     channels = list(msg.channels)
@@ -268,6 +281,43 @@ def _drop_topic(topic: str) -> StreamFault:
 
     drop.__doc__ = f"No {topic} messages in [start, start + duration)."
     return drop
+
+
+def _camera_blackout(stream: list[StreamMessage], params: dict[str, Any], ctx: FaultContext,
+                     rng: np.random.Generator) -> tuple[list[StreamMessage], dict[str, Any]]:
+    """No feature messages in [start, start + duration); with ``camera`` set, the messages
+    stay and only that camera's rows (``camera_id``) leave them, as when one camera of a
+    stereo rig goes dark."""
+    if params["camera"] is None:
+        return _drop_topic(TOPIC_FEATURES)(stream, params, ctx, rng)
+    window = _window(params, ctx)
+    camera = int(params["camera"])
+    stream = list(stream)
+    removed = messages = 0
+    for i in _indices(stream, TOPIC_FEATURES, window):
+        msg = stream[i].msg
+        if not _rows_consistent(msg):
+            continue   # a malformed cloud: which value belongs to which row is unknown
+        keep = np.flatnonzero(camera_column(msg) != camera)
+        if len(keep) == len(msg.points):
+            continue
+        removed += len(msg.points) - len(keep)
+        messages += 1
+        stream[i] = stream[i]._replace(msg=_rows(msg, keep))
+    return stream, {**_interval_record(window, ctx), "removed": removed,
+                    "messages": messages}
+
+
+def _rows_consistent(msg: Any) -> bool:
+    return all(len(c.values) == len(msg.points) for c in msg.channels)
+
+
+def _rows(msg: Any, take: np.ndarray) -> Any:
+    """A copy of a cloud with the rows ``take`` (indices, in that order)."""
+    take = np.asarray(take, dtype=np.int64)
+    channels = [replace(c, values=np.asarray(c.values, dtype=np.float32)[take])
+                for c in msg.channels]
+    return replace(msg, points=[msg.points[int(j)] for j in take], channels=channels)
 
 
 def _frame_drop(stream: list[StreamMessage], params: dict[str, Any], ctx: FaultContext,
@@ -405,6 +455,75 @@ def _track_switches(stream: list[StreamMessage], params: dict[str, Any],
         stream[i] = stream[i]._replace(msg=replace(msg, points=points, channels=channels))
         images += 1
     return stream, {"switches": switches, "images": images, "ended": len(ended)}
+
+
+def _stereo_mismatches(stream: list[StreamMessage], params: dict[str, Any], ctx: FaultContext,
+                       rng: np.random.Generator) -> tuple[list[StreamMessage], dict[str, Any]]:
+    """A fraction of the cam1 rows (``camera_id`` 1 with a cam0 row of the same id in the
+    message) matched to the wrong spot on the epipolar line: the cam1 measurement becomes
+    the projection of the cam0 row's ray at another depth, its disparity off by a random
+    ``min_px``..``max_px`` in a random direction (the other one where the first passes
+    infinity or leaves cam1's image; rows where both do are skipped and counted). Point and
+    ``u``, ``v`` move together; velocities are left as they were."""
+    if ctx.camera1 is None or ctx.T_BC is None or ctx.T_BC1 is None:
+        raise ValueError("stereo-mismatches: needs cam1's calibration")
+    T_C1C0 = np.linalg.inv(ctx.T_BC1) @ ctx.T_BC
+    R, t = T_C1C0[:3, :3], T_C1C0[:3, 3]
+    camera = ctx.camera1
+    focal = float(camera.K[0, 0])
+    stream = list(stream)
+    candidates: list[tuple[int, int, int]] = []    # message, cam1 row, cam0 row
+    for i in _indices(stream, TOPIC_FEATURES, _window(params, ctx)):
+        msg = stream[i].msg
+        index = _channel(msg, "id")
+        if index is None or not _rows_consistent(msg):
+            continue
+        ids = np.asarray(msg.channels[index].values, dtype=float)
+        cams = camera_column(msg)
+        xy = np.array([[p.x, p.y] for p in msg.points], dtype=float).reshape(-1, 2)
+        finite = np.all(np.isfinite(xy), axis=1)
+        left = {float(ids[j]): j for j in np.flatnonzero((cams == 0) & finite)[::-1]}
+        candidates += [(i, int(j), left[float(ids[j])]) for j in np.flatnonzero(
+            (cams == 1) & finite) if float(ids[j]) in left]
+    chosen = sorted(int(c) for c in rng.choice(len(candidates), _how_many(
+        params["fraction"], len(candidates)), replace=False)) if candidates else []
+    moved: dict[int, list[tuple[int, np.ndarray, np.ndarray]]] = {}
+    skipped = 0
+    for c in chosen:
+        i, j1, j0 = candidates[c]
+        p0, p1 = stream[i].msg.points[j0], stream[i].msg.points[j1]
+        a = R @ np.array([p0.x, p0.y, 1.0])        # cam0's ray in cam1: a + rho t, rho = 1/z0
+        xy1 = np.array([p1.x, p1.y])
+        m = t[:2] - xy1 * t[2]
+        rho = float(m @ (xy1 * a[2] - a[:2]) / (m @ m))
+        per_px = (a[2] + rho * t[2]) / (focal * float(np.linalg.norm(m)))   # d rho / d pixel
+        shift = rng.uniform(params["min_px"], params["max_px"]) * (1 if rng.random() < 0.5
+                                                                   else -1)
+        for sign in (1.0, -1.0):
+            rho_wrong = rho + sign * shift * per_px
+            P = a + rho_wrong * t
+            uv, valid = camera.project(P[None])
+            if rho_wrong > 0.0 and valid[0] and camera.in_image(uv, 3.0)[0]:
+                moved.setdefault(i, []).append((j1, P[:2] / P[2], uv[0]))
+                break
+        else:
+            skipped += 1
+    for i, rows in moved.items():
+        msg = stream[i].msg
+        points = list(msg.points)
+        for j, xy, _ in rows:
+            points[j] = replace(points[j], x=float(xy[0]), y=float(xy[1]))
+        msg = replace(msg, points=points)
+        for name, column in (("u", 0), ("v", 1)):
+            index = _channel(msg, name)
+            if index is not None:
+                values = np.asarray(msg.channels[index].values, dtype=float).copy()
+                for j, _, uv in rows:
+                    values[j] = uv[column]
+                msg = _replace_channel(msg, index, values)
+        stream[i] = stream[i]._replace(msg=msg)
+    return stream, {"rows": len(chosen) - skipped, "of": len(candidates), "skipped": skipped,
+                    "messages": len(moved)}
 
 
 def _malformed_copy(msg: Any, kind: str, ctx: FaultContext, rng: np.random.Generator) -> Any:
@@ -546,9 +665,10 @@ KINDS: dict[str, _Kind] = {
                          "IMU messages delivered up to max_ms late (log time)", _imu_reorder),
     "imu-gap": _Kind({"start": None, "duration": None}, ("start", "duration"),
                      "no IMU messages in [start, start+duration)", _drop_topic(TOPIC_IMU)),
-    "camera-blackout": _Kind({"start": None, "duration": None}, ("start", "duration"),
-                             "no feature messages in [start, start+duration)",
-                             _drop_topic(TOPIC_FEATURES)),
+    "camera-blackout": _Kind({"start": None, "duration": None, "camera": None},
+                             ("start", "duration"),
+                             "no feature messages in [start, start+duration); with camera=N "
+                             "only that camera's rows removed", _camera_blackout),
     "frame-drop": _Kind({"fraction": 0.1, **_WINDOW}, (),
                         "a fraction of the feature messages dropped", _frame_drop),
     "outliers": _Kind({"fraction": 0.1, **_WINDOW}, (),
@@ -559,6 +679,10 @@ KINDS: dict[str, _Kind] = {
     "track-switches": _Kind({"fraction": 0.05, "noise_px": 0.3, "follow": 1.0, **_WINDOW}, (),
                             "a fraction of each image's tracks jump onto the nearest other "
                             "feature and follow it", _track_switches),
+    "stereo-mismatches": _Kind({"fraction": 0.05, "min_px": 5.0, "max_px": 40.0, **_WINDOW},
+                               (), "a fraction of the cam1 rows moved along the epipolar "
+                               "line by min_px..max_px of disparity (wrong depth)",
+                               _stereo_mismatches),
     "malformed": _Kind({"fraction": 0.05, **_WINDOW}, (),
                        "a fraction of the feature messages empty, unnamed, with an extra "
                        "channel or with mismatched channel lengths", _malformed),
@@ -595,6 +719,12 @@ def _check(name: str, params: dict[str, float | None]) -> None:
             raise bad(key, "must be in (0, 1)")
         if key == "offset" and not 0.0 <= value < 1.0:
             raise bad(key, "must be in [0, 1)")
+        if key == "camera" and not (value >= 0.0 and value == math.floor(value)):
+            raise bad(key, "must be a camera id (0, 1, ...)")
+        if key in ("min_px", "max_px") and value <= 0.0:
+            raise bad(key, "must be > 0")
+    if params.get("min_px", 0.0) > params.get("max_px", math.inf):
+        raise bad("min_px", f"must not exceed max_px={params['max_px']:g}")
 
 
 def parse_fault(text: str) -> FaultSpec:
@@ -623,7 +753,7 @@ def parse_fault(text: str) -> FaultSpec:
 
 
 # What an unset optional parameter means, for --help.
-_UNSET = {"duration": "end", "at": "end", "back": "start"}
+_UNSET = {"duration": "end", "at": "end", "back": "start", "camera": "all"}
 
 
 def describe_faults() -> str:
