@@ -430,6 +430,69 @@ def test_stereo_faults_leave_a_monocular_bag_alone() -> None:
     assert all(a.msg is b.msg for a, b in zip(mono, faulty))
 
 
+def _pairs(parsed: m.ParsedFeatures) -> dict[int, tuple[tuple[float, ...], tuple[float, ...]]]:
+    """id -> (cam0 point, cam1 point) of the ids with rows in both cameras."""
+    frame = parsed.frame
+    rows: dict[int, dict[int, tuple[float, ...]]] = {}
+    for track, camera, xy in zip(frame.ids.tolist(), frame.camera_ids.tolist(), frame.xy):
+        rows.setdefault(track, {})[camera] = tuple(xy.tolist())
+    return {t: (r[0], r[1]) for t, r in rows.items() if 0 in r and 1 in r}
+
+
+def test_wrong_associations_carry_cam1_rows_along() -> None:
+    """The cam1 row of a point takes the id its cam0 row now has."""
+    stream = list(stereo_stream())
+    faulty, (record,) = inject(stream, "wrong-associations:fraction=0.2")
+    assert record["cam1_rows"] > 0.6 * record["features"]
+    for a, b in zip(features(stream), features(faulty)):
+        pa, pb = decoded(a), decoded(b)
+        assert sorted(_pairs(pa).values()) == sorted(_pairs(pb).values())
+        assert len(_pairs(pb)) == np.sum(pb.frame.camera_ids == 1)
+
+
+def test_track_switches_report_the_cam1_row_of_the_point_followed() -> None:
+    stream = list(stereo_stream())
+    faulty, (record,) = inject(stream, "track-switches:fraction=0.1,noise_px=0")
+    assert record["switches"] > 50
+    followers = 0
+    for a, b in zip(features(stream), features(faulty)):
+        before, after = _pairs(decoded(a)), _pairs(decoded(b))
+        pb = decoded(b)
+        left = set(pb.frame.ids[pb.frame.camera_ids == 0].tolist())
+        assert set(pb.frame.ids[pb.frame.camera_ids == 1].tolist()) <= left
+        for track, pair in after.items():
+            assert pair in before.values()        # a real (cam0, cam1) pair of one point
+            followers += before.get(track) != pair
+    assert followers > 50
+
+
+def test_outliers_in_cam1_rows_use_cam1s_model() -> None:
+    stream = list(stereo_stream())
+    faulty, (record,) = inject(stream, "outliers:fraction=0.2")
+    moved = {0: 0, 1: 0}
+    for a, b in zip(features(stream), features(faulty)):
+        pa, pb = decoded(a), decoded(b)
+        changed = np.any(pa.frame.xy != pb.frame.xy, axis=1)
+        for camera, model in ((0, CAM0), (1, CAM1)):
+            rows = changed & (pb.frame.camera_ids == camera)
+            np.testing.assert_allclose(model.undistort(pb.uv[rows]), pb.frame.xy[rows],
+                                       atol=1e-5)
+            moved[camera] += int(rows.sum())
+    assert moved[0] > 100 and moved[1] > 100 and sum(moved.values()) == record["features"]
+
+
+def test_malformed_unnamed_stereo_message_keeps_the_camera_ids() -> None:
+    """Unnamed channels of a stereo message: VINS-Fusion's six, not VINS-Mono's five."""
+    stream = list(stereo_stream())
+    faulty, _ = inject(stream, "malformed:fraction=0.2")
+    unnamed = [x for x in features(faulty) if x.msg.channels and not x.msg.channels[0].name]
+    assert unnamed and all(len(x.msg.channels) == 6 for x in unnamed)
+    for x in unnamed:
+        original = next(a for a in features(stream) if a.log_ns == x.log_ns)
+        np.testing.assert_array_equal(decoded(x).frame.camera_ids,
+                                      decoded(original).frame.camera_ids)
+
+
 def _skew(v: np.ndarray) -> np.ndarray:
     return np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]])
 

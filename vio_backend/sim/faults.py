@@ -176,7 +176,7 @@ def _channel(msg: Any, name: str) -> int | None:
 def camera_column(msg: Any) -> np.ndarray:
     """The camera id of every row (0 without a ``camera_id`` channel)."""
     index = _channel(msg, "camera_id")
-    if index is None:
+    if index is None or len(msg.channels[index].values) != len(msg.points):
         return np.zeros(len(msg.points))
     return np.asarray(msg.channels[index].values, dtype=float)
 
@@ -335,7 +335,8 @@ def _outliers(stream: list[StreamMessage], params: dict[str, Any], ctx: FaultCon
               rng: np.random.Generator) -> tuple[list[StreamMessage], dict[str, Any]]:
     """A fraction of the valid features measured at a uniformly random pixel: the point
     becomes its normalized coordinates (the camera model undistorts the pixel) and the
-    u, v channels the pixel, as a tracker that locked onto the wrong spot reports it."""
+    u, v channels the pixel, as a tracker that locked onto the wrong spot reports it.
+    cam1 rows of a stereo bag get a pixel of cam1's image, undistorted with cam1's model."""
     messages = _indices(stream, TOPIC_FEATURES, _window(params, ctx))
     by_message, picked, of = _pick_features(stream, messages, params["fraction"], rng,
                                             finite_only=True)
@@ -345,6 +346,12 @@ def _outliers(stream: list[StreamMessage], params: dict[str, Any], ctx: FaultCon
         item = stream[i]
         uv = rng.uniform([0.0, 0.0], [camera.width - 1.0, camera.height - 1.0], (len(js), 2))
         xy = camera.undistort(uv)
+        right = camera_column(item.msg)[js] == 1
+        if ctx.camera1 is not None and right.any():
+            other = ctx.camera1
+            uv[right] *= [(other.width - 1.0) / (camera.width - 1.0),
+                          (other.height - 1.0) / (camera.height - 1.0)]
+            xy[right] = other.undistort(uv[right])
         points = list(item.msg.points)
         for j, (x, y) in zip(js, xy):
             points[j] = replace(points[j], x=float(x), y=float(y))
@@ -363,24 +370,38 @@ def _wrong_associations(stream: list[StreamMessage], params: dict[str, Any],
                         ctx: FaultContext, rng: np.random.Generator
                         ) -> tuple[list[StreamMessage], dict[str, Any]]:
     """In every image, a fraction of the tracks swap ids in pairs: each of the two points
-    is reported under the other's track id (a tracker's wrong association)."""
+    is reported under the other's track id (a tracker's wrong association). In a stereo
+    bag the tracks are cam0's, and their cam1 rows (matched from the same points) swap
+    along."""
     stream = list(stream)
     swapped = 0
     images = 0
+    cam1_rows = 0
     for i in _indices(stream, TOPIC_FEATURES, _window(params, ctx)):
         item = stream[i]
         index = _channel(item.msg, "id")
-        n = len(item.msg.points)
+        cams = camera_column(item.msg)
+        left = np.flatnonzero(cams == 0)
+        n = len(left)
         pairs = min(int(math.floor(params["fraction"] * n / 2 + 0.5)), n // 2)
         if index is None or pairs == 0:
             continue
         ids = np.asarray(item.msg.channels[index].values, dtype=float).copy()
-        chosen = rng.choice(n, 2 * pairs, replace=False).reshape(pairs, 2)
+        original = ids.copy()
+        chosen = left[rng.choice(n, 2 * pairs, replace=False).reshape(pairs, 2)]
         ids[chosen[:, 0]], ids[chosen[:, 1]] = ids[chosen[:, 1]], ids[chosen[:, 0]].copy()
+        right = np.flatnonzero(cams == 1)
+        if len(right):
+            swap = dict(zip(original[chosen.ravel()].tolist(), ids[chosen.ravel()].tolist()))
+            for j in right:
+                if float(original[j]) in swap:
+                    ids[j] = swap[float(original[j])]
+                    cam1_rows += 1
         stream[i] = item._replace(msg=_replace_channel(item.msg, index, ids))
         swapped += 2 * pairs
         images += 1
-    return stream, {"features": swapped, "images": images}
+    record = {"features": swapped, "images": images}
+    return stream, record if not cam1_rows else {**record, "cam1_rows": cam1_rows}
 
 
 def _track_switches(stream: list[StreamMessage], params: dict[str, Any],
@@ -393,7 +414,9 @@ def _track_switches(stream: list[StreamMessage], params: dict[str, Any],
     follower reports it with ``noise_px`` (σ per axis) of its own: two trackers on one
     corner settle close to each other, not on the same subpixel. With ``follow=0`` the
     tracker loses the track instead, at the same rate: the track ends there (short
-    tracks), which is what a backend that cut every switch at once would have left."""
+    tracks), which is what a backend that cut every switch at once would have left.
+    In a stereo bag the tracks are cam0's; a track reports the cam1 row of the point it
+    follows (with noise of its own), right after its cam0 row."""
     stream = list(stream)
     follows: dict[int, int] = {}   # switched track id -> id of the point it now reports
     ended: set[int] = set()
@@ -404,10 +427,13 @@ def _track_switches(stream: list[StreamMessage], params: dict[str, Any],
         if index is None or not msg.points:
             continue
         ids = np.asarray(msg.channels[index].values, dtype=float).astype(np.int64)
-        row_of = {int(t): j for j, t in enumerate(ids)}
+        cams = camera_column(msg)
+        left = np.flatnonzero(cams == 0)
+        row_of = {int(ids[j]): int(j) for j in left}
         xy = np.array([[p.x, p.y] for p in msg.points], dtype=float)
         rows: list[tuple[int, int]] = []  # (track id, row of the original it reports)
-        for j, track in enumerate(int(t) for t in ids):
+        for j in left.tolist():
+            track = int(ids[j])
             if track in ended or track in follows:
                 continue
             rows.append((track, j))
@@ -418,7 +444,7 @@ def _track_switches(stream: list[StreamMessage], params: dict[str, Any],
         free = [k for k, (track, j) in enumerate(rows)
                 if track not in follows and np.all(np.isfinite(xy[j]))]
         count = min(_how_many(params["fraction"], len(rows)), len(free))
-        finite = np.flatnonzero(np.all(np.isfinite(xy), axis=1))
+        finite = left[np.all(np.isfinite(xy[left]), axis=1)]
         for k in (rng.choice(free, count, replace=False) if count else []):
             track, j = rows[int(k)]
             others = finite[ids[finite] != track]
@@ -434,9 +460,20 @@ def _track_switches(stream: list[StreamMessage], params: dict[str, Any],
                 ended.add(track)
         rows = [r for r in rows if r[1] >= 0]
         rows.sort(key=lambda r: (r[1], r[0]))
+        right = {int(ids[j]): int(j) for j in np.flatnonzero(cams == 1)}
+        if right:   # each cam0 row brings the cam1 row of the point it reports
+            rows = [row for track, j in rows for row in
+                    [(track, j)] + ([(track, right[int(ids[j])])] if int(ids[j]) in right
+                                    else [])]
         take = np.array([j for _, j in rows], dtype=int)
-        follower = np.array([track != int(ids[j]) for track, j in rows])
-        noise = rng.normal(0.0, params["noise_px"], (int(follower.sum()), 2))
+        follower = np.array([track != int(ids[j]) for track, j in rows], dtype=bool)
+        of_cam1 = cams[take] == 1
+        noise = np.zeros((len(rows), 2))
+        noise[follower & ~of_cam1] = rng.normal(0.0, params["noise_px"],
+                                                (int(np.sum(follower & ~of_cam1)), 2))
+        if np.any(follower & of_cam1):
+            noise[follower & of_cam1] = rng.normal(0.0, params["noise_px"],
+                                                   (int(np.sum(follower & of_cam1)), 2))
         pixel = {_channel(msg, "u"): 0, _channel(msg, "v"): 1}
         channels = []
         for c, channel in enumerate(msg.channels):
@@ -444,14 +481,16 @@ def _track_switches(stream: list[StreamMessage], params: dict[str, Any],
             if c == index:
                 values = np.array([track for track, _ in rows], dtype=float)
             elif c in pixel:
-                values[follower] += noise[:, pixel[c]]
+                values[follower] += noise[follower, pixel[c]]
             channels.append(replace(channel, values=np.asarray(values, dtype=np.float32)))
         focal = ctx.camera.K[[0, 1], [0, 1]]
+        focal1 = focal if ctx.camera1 is None else ctx.camera1.K[[0, 1], [0, 1]]
         points = [msg.points[j] for j in take]
-        for n, k in enumerate(np.flatnonzero(follower)):
+        for k in np.flatnonzero(follower):
             p = points[k]
-            points[k] = replace(p, x=float(p.x + noise[n, 0] / focal[0]),
-                                y=float(p.y + noise[n, 1] / focal[1]))
+            f = focal1 if of_cam1[k] else focal
+            points[k] = replace(p, x=float(p.x + noise[k, 0] / f[0]),
+                                y=float(p.y + noise[k, 1] / f[1]))
         stream[i] = stream[i]._replace(msg=replace(msg, points=points, channels=channels))
         images += 1
     return stream, {"switches": switches, "images": images, "ended": len(ended)}
@@ -532,15 +571,18 @@ def _malformed_copy(msg: Any, kind: str, ctx: FaultContext, rng: np.random.Gener
     if kind == "empty":
         return replace(msg, points=[], channels=[])
     if kind == "unnamed":
+        # VINS-Mono's five channels; a stereo message keeps its camera ids in VINS-Fusion's
+        # six (an unnamed 5-channel id would have to encode the camera).
+        stereo = bool(np.any(camera_column(msg) != 0))
         columns = []
-        for name in VINS_MONO_ORDER:
+        for name in VINS_FUSION_ORDER if stereo else VINS_MONO_ORDER:
             index = _channel(msg, name)
             if index is None and name.startswith("velocity"):
                 columns.append(np.zeros(n))
                 continue
             if index is None:
                 raise ValueError(f"malformed: a feature message without a '{name}' channel "
-                                 "cannot be rewritten in the unnamed VINS-Mono layout")
+                                 "cannot be rewritten in an unnamed layout")
             columns.append(np.asarray(msg.channels[index].values, dtype=float))
         return replace(msg, channels=[channel_cls(name="", values=ctx.types.float32_seq(c))
                                       for c in columns])
@@ -557,7 +599,8 @@ def _malformed_copy(msg: Any, kind: str, ctx: FaultContext, rng: np.random.Gener
 def _malformed(stream: list[StreamMessage], params: dict[str, Any], ctx: FaultContext,
                rng: np.random.Generator) -> tuple[list[StreamMessage], dict[str, Any]]:
     """A fraction of the feature messages rewritten, cycling in time order through: an
-    empty cloud (valid), unnamed channels in the VINS-Mono order (valid), an extra unknown
+    empty cloud (valid), unnamed channels in the VINS-Mono order (VINS-Fusion's for a
+    message with cam1 rows; valid), an extra unknown
     named channel (valid), a channel with one value more than there are points (malformed,
     to be dropped)."""
     candidates = _indices(stream, TOPIC_FEATURES, _window(params, ctx))
