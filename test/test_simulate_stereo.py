@@ -26,6 +26,7 @@ from vio_backend.sim.stereo import triangulate
 
 REPO = Path(__file__).resolve().parents[1]
 BUNDLED = REPO / "bags" / "mh01_features"
+BUNDLED_STEREO = REPO / "bags" / "mh01_stereo_features"
 NS = 10**9
 CFG = Config()
 TYPES = m.RosbagsTypes()
@@ -618,3 +619,25 @@ def test_from_bag_needs_ground_truth_and_a_monocular_bag(tmp_path: Path,
     assert simulate([str(tmp_path / "x"), "--from-bag", str(tmp_path / "imu_and_features"),
                      "--stereo"]) == 2
     assert "needs the bag's /groundtruth" in capsys.readouterr().err
+
+
+def test_bundled_stereo_bag_is_the_monocular_one_with_cam1() -> None:
+    """bags/mh01_stereo_features as bags/README.md describes it."""
+    summary = bag_summary(BUNDLED_STEREO)
+    assert {name: t.count for name, t in summary.topics.items()} == {
+        "/imu0": 15201, "/cam0/features": 1520, "/cam0/camera_info": 1520,
+        "/cam1/camera_info": 1520, "/tf_static": 1, "/groundtruth": 15201}
+    assert (summary.start_ns, summary.end_ns) == (bag_summary(BUNDLED).start_ns,
+                                                  bag_summary(BUNDLED).end_ns)
+    mono = read_messages(BUNDLED, ["/cam0/features"])
+    rows = 0
+    for a, b in zip(mono, read_messages(BUNDLED_STEREO, ["/cam0/features"])):
+        pa, pb = decoded(a), decoded(b)
+        zero = pb.frame.camera_ids == 0
+        assert a.t_ns == b.t_ns
+        np.testing.assert_array_equal(pa.frame.ids, pb.frame.ids[zero])
+        np.testing.assert_array_equal(pa.frame.xy, pb.frame.xy[zero])
+        np.testing.assert_array_equal(pa.uv, pb.uv[zero])
+        np.testing.assert_array_equal(pa.velocity, pb.velocity[zero])
+        rows += int(np.sum(~zero))
+    assert rows == 160246
