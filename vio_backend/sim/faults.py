@@ -14,6 +14,11 @@ is reproducible and adding a fault does not change which samples another one hit
 Faults that hit a fraction of the samples or features accept ``start`` and ``duration`` to
 confine them to a window (default: the whole bag), so a test can place them after the
 estimator has started tracking.
+
+Stereo bags (cam1 rows with ``camera_id`` 1 in the cam0 message) have faults of their own:
+``camera-blackout`` with ``camera=N`` removes only that camera's rows, and
+``stereo-mismatches`` moves cam1 rows along the epipolar line (a left-right match on the
+wrong spot: the same id at another depth).
 """
 from __future__ import annotations
 
@@ -45,11 +50,22 @@ EXTRA_CHANNEL = "response"   # a detector score, as some front-ends add
 @dataclass(frozen=True)
 class FaultContext:
     """What faults need besides the stream: message classes for new messages, the camera
-    (random pixels to normalized coordinates) and the time origin of ``start``/``at``."""
+    (random pixels to normalized coordinates), the time origin of ``start``/``at`` and, for
+    the stereo faults, cam1's model and both extrinsics (T_BC of cam0 and cam1)."""
 
     types: MessageTypes
     camera: CameraModel
     t0_ns: int
+    camera1: CameraModel | None = None
+    T_BC: np.ndarray | None = None
+    T_BC1: np.ndarray | None = None
+
+    @classmethod
+    def from_config(cls, types: MessageTypes, cfg: Any, t0_ns: int) -> "FaultContext":
+        """Both cameras of a :class:`vio_backend.core.config.Config` (``camera.*`` and
+        ``camera1.*``)."""
+        return cls(types, CameraModel.from_config(cfg), t0_ns,
+                   CameraModel.from_config(cfg, camera=1), cfg.T_BC, cfg.camera_T_BC(1))
 
 
 @dataclass(frozen=True)
@@ -157,6 +173,14 @@ def _channel(msg: Any, name: str) -> int | None:
     return names.index(name) if name in names else None
 
 
+def camera_column(msg: Any) -> np.ndarray:
+    """The camera id of every row (0 without a ``camera_id`` channel)."""
+    index = _channel(msg, "camera_id")
+    if index is None or len(msg.channels[index].values) != len(msg.points):
+        return np.zeros(len(msg.points))
+    return np.asarray(msg.channels[index].values, dtype=float)
+
+
 def _replace_channel(msg: Any, index: int, values: np.ndarray) -> Any:
     """A copy of a cloud with channel ``index`` holding ``values``."""
     channels = list(msg.channels)
@@ -259,6 +283,43 @@ def _drop_topic(topic: str) -> StreamFault:
     return drop
 
 
+def _camera_blackout(stream: list[StreamMessage], params: dict[str, Any], ctx: FaultContext,
+                     rng: np.random.Generator) -> tuple[list[StreamMessage], dict[str, Any]]:
+    """No feature messages in [start, start + duration); with ``camera`` set, the messages
+    stay and only that camera's rows (``camera_id``) leave them, as when one camera of a
+    stereo rig goes dark."""
+    if params["camera"] is None:
+        return _drop_topic(TOPIC_FEATURES)(stream, params, ctx, rng)
+    window = _window(params, ctx)
+    camera = int(params["camera"])
+    stream = list(stream)
+    removed = messages = 0
+    for i in _indices(stream, TOPIC_FEATURES, window):
+        msg = stream[i].msg
+        if not _rows_consistent(msg):
+            continue   # a malformed cloud: which value belongs to which row is unknown
+        keep = np.flatnonzero(camera_column(msg) != camera)
+        if len(keep) == len(msg.points):
+            continue
+        removed += len(msg.points) - len(keep)
+        messages += 1
+        stream[i] = stream[i]._replace(msg=_rows(msg, keep))
+    return stream, {**_interval_record(window, ctx), "removed": removed,
+                    "messages": messages}
+
+
+def _rows_consistent(msg: Any) -> bool:
+    return all(len(c.values) == len(msg.points) for c in msg.channels)
+
+
+def _rows(msg: Any, take: np.ndarray) -> Any:
+    """A copy of a cloud with the rows ``take`` (indices, in that order)."""
+    take = np.asarray(take, dtype=np.int64)
+    channels = [replace(c, values=np.asarray(c.values, dtype=np.float32)[take])
+                for c in msg.channels]
+    return replace(msg, points=[msg.points[int(j)] for j in take], channels=channels)
+
+
 def _frame_drop(stream: list[StreamMessage], params: dict[str, Any], ctx: FaultContext,
                 rng: np.random.Generator) -> tuple[list[StreamMessage], dict[str, Any]]:
     """A random fraction of the feature messages never arrive (a front-end that skips
@@ -274,7 +335,8 @@ def _outliers(stream: list[StreamMessage], params: dict[str, Any], ctx: FaultCon
               rng: np.random.Generator) -> tuple[list[StreamMessage], dict[str, Any]]:
     """A fraction of the valid features measured at a uniformly random pixel: the point
     becomes its normalized coordinates (the camera model undistorts the pixel) and the
-    u, v channels the pixel, as a tracker that locked onto the wrong spot reports it."""
+    u, v channels the pixel, as a tracker that locked onto the wrong spot reports it.
+    cam1 rows of a stereo bag get a pixel of cam1's image, undistorted with cam1's model."""
     messages = _indices(stream, TOPIC_FEATURES, _window(params, ctx))
     by_message, picked, of = _pick_features(stream, messages, params["fraction"], rng,
                                             finite_only=True)
@@ -284,6 +346,12 @@ def _outliers(stream: list[StreamMessage], params: dict[str, Any], ctx: FaultCon
         item = stream[i]
         uv = rng.uniform([0.0, 0.0], [camera.width - 1.0, camera.height - 1.0], (len(js), 2))
         xy = camera.undistort(uv)
+        right = camera_column(item.msg)[js] == 1
+        if ctx.camera1 is not None and right.any():
+            other = ctx.camera1
+            uv[right] *= [(other.width - 1.0) / (camera.width - 1.0),
+                          (other.height - 1.0) / (camera.height - 1.0)]
+            xy[right] = other.undistort(uv[right])
         points = list(item.msg.points)
         for j, (x, y) in zip(js, xy):
             points[j] = replace(points[j], x=float(x), y=float(y))
@@ -302,24 +370,38 @@ def _wrong_associations(stream: list[StreamMessage], params: dict[str, Any],
                         ctx: FaultContext, rng: np.random.Generator
                         ) -> tuple[list[StreamMessage], dict[str, Any]]:
     """In every image, a fraction of the tracks swap ids in pairs: each of the two points
-    is reported under the other's track id (a tracker's wrong association)."""
+    is reported under the other's track id (a tracker's wrong association). In a stereo
+    bag the tracks are cam0's, and their cam1 rows (matched from the same points) swap
+    along."""
     stream = list(stream)
     swapped = 0
     images = 0
+    cam1_rows = 0
     for i in _indices(stream, TOPIC_FEATURES, _window(params, ctx)):
         item = stream[i]
         index = _channel(item.msg, "id")
-        n = len(item.msg.points)
+        cams = camera_column(item.msg)
+        left = np.flatnonzero(cams == 0)
+        n = len(left)
         pairs = min(int(math.floor(params["fraction"] * n / 2 + 0.5)), n // 2)
         if index is None or pairs == 0:
             continue
         ids = np.asarray(item.msg.channels[index].values, dtype=float).copy()
-        chosen = rng.choice(n, 2 * pairs, replace=False).reshape(pairs, 2)
+        original = ids.copy()
+        chosen = left[rng.choice(n, 2 * pairs, replace=False).reshape(pairs, 2)]
         ids[chosen[:, 0]], ids[chosen[:, 1]] = ids[chosen[:, 1]], ids[chosen[:, 0]].copy()
+        right = np.flatnonzero(cams == 1)
+        if len(right):
+            swap = dict(zip(original[chosen.ravel()].tolist(), ids[chosen.ravel()].tolist()))
+            for j in right:
+                if float(original[j]) in swap:
+                    ids[j] = swap[float(original[j])]
+                    cam1_rows += 1
         stream[i] = item._replace(msg=_replace_channel(item.msg, index, ids))
         swapped += 2 * pairs
         images += 1
-    return stream, {"features": swapped, "images": images}
+    record = {"features": swapped, "images": images}
+    return stream, record if not cam1_rows else {**record, "cam1_rows": cam1_rows}
 
 
 def _track_switches(stream: list[StreamMessage], params: dict[str, Any],
@@ -332,7 +414,9 @@ def _track_switches(stream: list[StreamMessage], params: dict[str, Any],
     follower reports it with ``noise_px`` (σ per axis) of its own: two trackers on one
     corner settle close to each other, not on the same subpixel. With ``follow=0`` the
     tracker loses the track instead, at the same rate: the track ends there (short
-    tracks), which is what a backend that cut every switch at once would have left."""
+    tracks), which is what a backend that cut every switch at once would have left.
+    In a stereo bag the tracks are cam0's; a track reports the cam1 row of the point it
+    follows (with noise of its own), right after its cam0 row."""
     stream = list(stream)
     follows: dict[int, int] = {}   # switched track id -> id of the point it now reports
     ended: set[int] = set()
@@ -343,10 +427,13 @@ def _track_switches(stream: list[StreamMessage], params: dict[str, Any],
         if index is None or not msg.points:
             continue
         ids = np.asarray(msg.channels[index].values, dtype=float).astype(np.int64)
-        row_of = {int(t): j for j, t in enumerate(ids)}
+        cams = camera_column(msg)
+        left = np.flatnonzero(cams == 0)
+        row_of = {int(ids[j]): int(j) for j in left}
         xy = np.array([[p.x, p.y] for p in msg.points], dtype=float)
         rows: list[tuple[int, int]] = []  # (track id, row of the original it reports)
-        for j, track in enumerate(int(t) for t in ids):
+        for j in left.tolist():
+            track = int(ids[j])
             if track in ended or track in follows:
                 continue
             rows.append((track, j))
@@ -357,7 +444,7 @@ def _track_switches(stream: list[StreamMessage], params: dict[str, Any],
         free = [k for k, (track, j) in enumerate(rows)
                 if track not in follows and np.all(np.isfinite(xy[j]))]
         count = min(_how_many(params["fraction"], len(rows)), len(free))
-        finite = np.flatnonzero(np.all(np.isfinite(xy), axis=1))
+        finite = left[np.all(np.isfinite(xy[left]), axis=1)]
         for k in (rng.choice(free, count, replace=False) if count else []):
             track, j = rows[int(k)]
             others = finite[ids[finite] != track]
@@ -373,9 +460,20 @@ def _track_switches(stream: list[StreamMessage], params: dict[str, Any],
                 ended.add(track)
         rows = [r for r in rows if r[1] >= 0]
         rows.sort(key=lambda r: (r[1], r[0]))
+        right = {int(ids[j]): int(j) for j in np.flatnonzero(cams == 1)}
+        if right:   # each cam0 row brings the cam1 row of the point it reports
+            rows = [row for track, j in rows for row in
+                    [(track, j)] + ([(track, right[int(ids[j])])] if int(ids[j]) in right
+                                    else [])]
         take = np.array([j for _, j in rows], dtype=int)
-        follower = np.array([track != int(ids[j]) for track, j in rows])
-        noise = rng.normal(0.0, params["noise_px"], (int(follower.sum()), 2))
+        follower = np.array([track != int(ids[j]) for track, j in rows], dtype=bool)
+        of_cam1 = cams[take] == 1
+        noise = np.zeros((len(rows), 2))
+        noise[follower & ~of_cam1] = rng.normal(0.0, params["noise_px"],
+                                                (int(np.sum(follower & ~of_cam1)), 2))
+        if np.any(follower & of_cam1):
+            noise[follower & of_cam1] = rng.normal(0.0, params["noise_px"],
+                                                   (int(np.sum(follower & of_cam1)), 2))
         pixel = {_channel(msg, "u"): 0, _channel(msg, "v"): 1}
         channels = []
         for c, channel in enumerate(msg.channels):
@@ -383,17 +481,88 @@ def _track_switches(stream: list[StreamMessage], params: dict[str, Any],
             if c == index:
                 values = np.array([track for track, _ in rows], dtype=float)
             elif c in pixel:
-                values[follower] += noise[:, pixel[c]]
+                values[follower] += noise[follower, pixel[c]]
             channels.append(replace(channel, values=np.asarray(values, dtype=np.float32)))
         focal = ctx.camera.K[[0, 1], [0, 1]]
+        focal1 = focal if ctx.camera1 is None else ctx.camera1.K[[0, 1], [0, 1]]
         points = [msg.points[j] for j in take]
-        for n, k in enumerate(np.flatnonzero(follower)):
+        for k in np.flatnonzero(follower):
             p = points[k]
-            points[k] = replace(p, x=float(p.x + noise[n, 0] / focal[0]),
-                                y=float(p.y + noise[n, 1] / focal[1]))
+            f = focal1 if of_cam1[k] else focal
+            points[k] = replace(p, x=float(p.x + noise[k, 0] / f[0]),
+                                y=float(p.y + noise[k, 1] / f[1]))
         stream[i] = stream[i]._replace(msg=replace(msg, points=points, channels=channels))
         images += 1
     return stream, {"switches": switches, "images": images, "ended": len(ended)}
+
+
+def _stereo_mismatches(stream: list[StreamMessage], params: dict[str, Any], ctx: FaultContext,
+                       rng: np.random.Generator) -> tuple[list[StreamMessage], dict[str, Any]]:
+    """A fraction of the cam1 rows (``camera_id`` 1 with a cam0 row of the same id in the
+    message) matched to the wrong spot on the epipolar line: the cam1 measurement becomes
+    the projection of the cam0 row's ray at another depth, its disparity off by a random
+    ``min_px``..``max_px`` in a random direction (the other one where the first passes
+    infinity or leaves cam1's image; rows where both do are skipped and counted). Point and
+    ``u``, ``v`` move together; velocities are left as they were."""
+    if ctx.camera1 is None or ctx.T_BC is None or ctx.T_BC1 is None:
+        raise ValueError("stereo-mismatches: needs cam1's calibration")
+    T_C1C0 = np.linalg.inv(ctx.T_BC1) @ ctx.T_BC
+    R, t = T_C1C0[:3, :3], T_C1C0[:3, 3]
+    camera = ctx.camera1
+    focal = float(camera.K[0, 0])
+    stream = list(stream)
+    candidates: list[tuple[int, int, int]] = []    # message, cam1 row, cam0 row
+    for i in _indices(stream, TOPIC_FEATURES, _window(params, ctx)):
+        msg = stream[i].msg
+        index = _channel(msg, "id")
+        if index is None or not _rows_consistent(msg):
+            continue
+        ids = np.asarray(msg.channels[index].values, dtype=float)
+        cams = camera_column(msg)
+        xy = np.array([[p.x, p.y] for p in msg.points], dtype=float).reshape(-1, 2)
+        finite = np.all(np.isfinite(xy), axis=1)
+        left = {float(ids[j]): j for j in np.flatnonzero((cams == 0) & finite)[::-1]}
+        candidates += [(i, int(j), left[float(ids[j])]) for j in np.flatnonzero(
+            (cams == 1) & finite) if float(ids[j]) in left]
+    chosen = sorted(int(c) for c in rng.choice(len(candidates), _how_many(
+        params["fraction"], len(candidates)), replace=False)) if candidates else []
+    moved: dict[int, list[tuple[int, np.ndarray, np.ndarray]]] = {}
+    skipped = 0
+    for c in chosen:
+        i, j1, j0 = candidates[c]
+        p0, p1 = stream[i].msg.points[j0], stream[i].msg.points[j1]
+        a = R @ np.array([p0.x, p0.y, 1.0])        # cam0's ray in cam1: a + rho t, rho = 1/z0
+        xy1 = np.array([p1.x, p1.y])
+        m = t[:2] - xy1 * t[2]
+        rho = float(m @ (xy1 * a[2] - a[:2]) / (m @ m))
+        per_px = (a[2] + rho * t[2]) / (focal * float(np.linalg.norm(m)))   # d rho / d pixel
+        shift = rng.uniform(params["min_px"], params["max_px"]) * (1 if rng.random() < 0.5
+                                                                   else -1)
+        for sign in (1.0, -1.0):
+            rho_wrong = rho + sign * shift * per_px
+            P = a + rho_wrong * t
+            uv, valid = camera.project(P[None])
+            if rho_wrong > 0.0 and valid[0] and camera.in_image(uv, 3.0)[0]:
+                moved.setdefault(i, []).append((j1, P[:2] / P[2], uv[0]))
+                break
+        else:
+            skipped += 1
+    for i, rows in moved.items():
+        msg = stream[i].msg
+        points = list(msg.points)
+        for j, xy, _ in rows:
+            points[j] = replace(points[j], x=float(xy[0]), y=float(xy[1]))
+        msg = replace(msg, points=points)
+        for name, column in (("u", 0), ("v", 1)):
+            index = _channel(msg, name)
+            if index is not None:
+                values = np.asarray(msg.channels[index].values, dtype=float).copy()
+                for j, _, uv in rows:
+                    values[j] = uv[column]
+                msg = _replace_channel(msg, index, values)
+        stream[i] = stream[i]._replace(msg=msg)
+    return stream, {"rows": len(chosen) - skipped, "of": len(candidates), "skipped": skipped,
+                    "messages": len(moved)}
 
 
 def _malformed_copy(msg: Any, kind: str, ctx: FaultContext, rng: np.random.Generator) -> Any:
@@ -402,15 +571,18 @@ def _malformed_copy(msg: Any, kind: str, ctx: FaultContext, rng: np.random.Gener
     if kind == "empty":
         return replace(msg, points=[], channels=[])
     if kind == "unnamed":
+        # VINS-Mono's five channels; a stereo message keeps its camera ids in VINS-Fusion's
+        # six (an unnamed 5-channel id would have to encode the camera).
+        stereo = bool(np.any(camera_column(msg) != 0))
         columns = []
-        for name in VINS_MONO_ORDER:
+        for name in VINS_FUSION_ORDER if stereo else VINS_MONO_ORDER:
             index = _channel(msg, name)
             if index is None and name.startswith("velocity"):
                 columns.append(np.zeros(n))
                 continue
             if index is None:
                 raise ValueError(f"malformed: a feature message without a '{name}' channel "
-                                 "cannot be rewritten in the unnamed VINS-Mono layout")
+                                 "cannot be rewritten in an unnamed layout")
             columns.append(np.asarray(msg.channels[index].values, dtype=float))
         return replace(msg, channels=[channel_cls(name="", values=ctx.types.float32_seq(c))
                                       for c in columns])
@@ -427,7 +599,8 @@ def _malformed_copy(msg: Any, kind: str, ctx: FaultContext, rng: np.random.Gener
 def _malformed(stream: list[StreamMessage], params: dict[str, Any], ctx: FaultContext,
                rng: np.random.Generator) -> tuple[list[StreamMessage], dict[str, Any]]:
     """A fraction of the feature messages rewritten, cycling in time order through: an
-    empty cloud (valid), unnamed channels in the VINS-Mono order (valid), an extra unknown
+    empty cloud (valid), unnamed channels in the VINS-Mono order (VINS-Fusion's for a
+    message with cam1 rows; valid), an extra unknown
     named channel (valid), a channel with one value more than there are points (malformed,
     to be dropped)."""
     candidates = _indices(stream, TOPIC_FEATURES, _window(params, ctx))
@@ -535,9 +708,10 @@ KINDS: dict[str, _Kind] = {
                          "IMU messages delivered up to max_ms late (log time)", _imu_reorder),
     "imu-gap": _Kind({"start": None, "duration": None}, ("start", "duration"),
                      "no IMU messages in [start, start+duration)", _drop_topic(TOPIC_IMU)),
-    "camera-blackout": _Kind({"start": None, "duration": None}, ("start", "duration"),
-                             "no feature messages in [start, start+duration)",
-                             _drop_topic(TOPIC_FEATURES)),
+    "camera-blackout": _Kind({"start": None, "duration": None, "camera": None},
+                             ("start", "duration"),
+                             "no feature messages in [start, start+duration); with camera=N "
+                             "only that camera's rows removed", _camera_blackout),
     "frame-drop": _Kind({"fraction": 0.1, **_WINDOW}, (),
                         "a fraction of the feature messages dropped", _frame_drop),
     "outliers": _Kind({"fraction": 0.1, **_WINDOW}, (),
@@ -548,6 +722,10 @@ KINDS: dict[str, _Kind] = {
     "track-switches": _Kind({"fraction": 0.05, "noise_px": 0.3, "follow": 1.0, **_WINDOW}, (),
                             "a fraction of each image's tracks jump onto the nearest other "
                             "feature and follow it", _track_switches),
+    "stereo-mismatches": _Kind({"fraction": 0.05, "min_px": 5.0, "max_px": 40.0, **_WINDOW},
+                               (), "a fraction of the cam1 rows moved along the epipolar "
+                               "line by min_px..max_px of disparity (wrong depth)",
+                               _stereo_mismatches),
     "malformed": _Kind({"fraction": 0.05, **_WINDOW}, (),
                        "a fraction of the feature messages empty, unnamed, with an extra "
                        "channel or with mismatched channel lengths", _malformed),
@@ -584,6 +762,12 @@ def _check(name: str, params: dict[str, float | None]) -> None:
             raise bad(key, "must be in (0, 1)")
         if key == "offset" and not 0.0 <= value < 1.0:
             raise bad(key, "must be in [0, 1)")
+        if key == "camera" and not (value >= 0.0 and value == math.floor(value)):
+            raise bad(key, "must be a camera id (0, 1, ...)")
+        if key in ("min_px", "max_px") and value <= 0.0:
+            raise bad(key, "must be > 0")
+    if params.get("min_px", 0.0) > params.get("max_px", math.inf):
+        raise bad("min_px", f"must not exceed max_px={params['max_px']:g}")
 
 
 def parse_fault(text: str) -> FaultSpec:
@@ -612,7 +796,7 @@ def parse_fault(text: str) -> FaultSpec:
 
 
 # What an unset optional parameter means, for --help.
-_UNSET = {"duration": "end", "at": "end", "back": "start"}
+_UNSET = {"duration": "end", "at": "end", "back": "start", "camera": "all"}
 
 
 def describe_faults() -> str:
