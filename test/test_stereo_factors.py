@@ -143,6 +143,8 @@ def test_a_stereo_pair_triangulates_from_one_keyframe():
 def test_keep_newest_counts_keyframes_and_keeps_a_pair_whole():
     builder = SmartFactorBuilder(STEREO)
     track = _stereo_track(builder, _poses(5), POINT)
+    track.keep_newest(5)  # 10 observations of 5 keyframes: nothing to drop
+    assert len(track) == 10
     track.keep_newest(3)
     assert track.keyframes == [2, 2, 3, 3, 4, 4]
     assert track.cams == [0, 1, 0, 1, 0, 1]

@@ -104,8 +104,10 @@ class Track:
         if len(self.keyframes) > count:
             first = len(self.keyframes) - count
             if self.is_stereo():  # keep both cameras of the oldest keyframe kept
-                oldest = sorted(set(self.keyframes))[-count]
-                first = self.keyframes.index(oldest)
+                distinct = sorted(set(self.keyframes))
+                if len(distinct) <= count:
+                    return
+                first = self.keyframes.index(distinct[-count])
             if first > 0:
                 del self.keyframes[:first], self.xy[:first], self.uv[:first], self.cams[:first]
                 self.dirty = True
