@@ -641,3 +641,31 @@ def test_bundled_stereo_bag_is_the_monocular_one_with_cam1() -> None:
         np.testing.assert_array_equal(pa.velocity, pb.velocity[zero])
         rows += int(np.sum(~zero))
     assert rows == 160246
+
+
+def test_from_bag_leaves_messages_without_a_camera_layout_alone(
+        tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    """Empty clouds, unnamed VINS-Mono channels (no camera id) and malformed clouds stay as
+    they were; the others get cam1 rows (an extra named channel copies its cam0 value)."""
+    source = tmp_path / "malformed"
+    assert simulate([str(source), "--synthetic", "--duration", "4", "--static-start", "0",
+                     "--features-per-frame", "40", "--fault", "malformed:fraction=0.4"]) == 0
+    capsys.readouterr()
+    assert simulate([str(tmp_path / "stereo"), "--from-bag", str(source), "--stereo"]) == 0
+    assert "16 feature frames left as they were" in capsys.readouterr().out
+    before = list(read_messages(source, ["/cam0/features"]))
+    after = list(read_messages(tmp_path / "stereo", ["/cam0/features"]))
+    kinds = {"alone": 0, "stereo": 0}
+    for a, b in zip(before, after):
+        names = [c.name for c in a.msg.channels]
+        lengths = {len(c.values) for c in a.msg.channels}
+        if not a.msg.points or not any(names) or lengths != {len(a.msg.points)}:
+            assert serialized(a) == serialized(b)
+            kinds["alone"] += 1
+            continue
+        pb = decoded(b)
+        assert np.any(pb.frame.camera_ids == 1)
+        if "response" in names:
+            assert [c.name for c in b.msg.channels] == names
+        kinds["stereo"] += 1
+    assert kinds == {"alone": 24, "stereo": 57}

@@ -31,8 +31,8 @@ from .bag_maker import (STEREO_TOPICS, TOPICS, Recording, StreamMessage, bag_str
 from .faults import (FaultContext, FaultSpec, apply_file_faults, apply_stream_faults,
                      describe_faults, parse_fault, write_fault_record)
 from .features import StereoParams, TrackParams
-from .stereo import Cam1Summary, add_cam1_to_stream
 from .imu import DEFAULT_ACC_BIAS, DEFAULT_GYRO_BIAS
+from .stereo import Cam1Summary, add_cam1_to_stream
 from .trajectory import MotionSpec, flight
 
 PROG = "vio-backend simulate"
@@ -201,6 +201,9 @@ def _summary(args: argparse.Namespace, stream: list[StreamMessage], counts: dict
         if isinstance(source, Cam1Summary):
             text += (f"cam1 {source.rows} rows ({source.tracks} of {source.of} tracks "
                      "triangulated), ")
+            if source.left_alone:
+                text += (f"{source.left_alone} feature frames left as they were "
+                         "(malformed or without a camera_id layout), ")
     text += f"{counts.get('/groundtruth', 0)} ground-truth poses, {size_mb:.1f} MB"
     if faults:
         text += f"; faults: {', '.join(f.name for f in faults)}"
@@ -214,7 +217,7 @@ def run(args: argparse.Namespace) -> int:
         if args.duration is not None and args.duration <= 0:
             raise ValueError(f"--duration must be > 0, got {args.duration}")
         _prepare_output(args.out, args.overwrite)
-        topics, stream, recording = _source(args, cfg)
+        topics, stream, source = _source(args, cfg)
         context = FaultContext.from_config(RosbagsTypes(), cfg, stream[0].log_ns)
         stream, records = apply_stream_faults(stream, args.fault, context, args.seed)
     except (ValueError, ConfigError, BagError) as exc:
@@ -229,7 +232,7 @@ def run(args: argparse.Namespace) -> int:
         shutil.rmtree(args.out, ignore_errors=True)
         print(f"{PROG}: error: {exc}", file=sys.stderr)
         return EXIT_UNUSABLE
-    print(_summary(args, stream, counts, recording, args.fault))
+    print(_summary(args, stream, counts, source, args.fault))
     return 0
 
 

@@ -38,11 +38,13 @@ TF_TOLERANCE = 1e-6       # bag extrinsic vs configuration, per matrix entry
 @dataclass(frozen=True)
 class Cam1Summary:
     """What :func:`add_cam1_to_stream` did: tracks whose point could be triangulated, of
-    all tracks, and the cam1 rows written."""
+    all tracks, the cam1 rows written and the feature messages with points left as they
+    were (malformed, or in the 5-channel unnamed layout, which has no camera id)."""
 
     tracks: int
     of: int
     rows: int
+    left_alone: int = 0
 
 
 def _column(msg: Any, name: str, names: list[str]) -> np.ndarray | None:
@@ -51,17 +53,16 @@ def _column(msg: Any, name: str, names: list[str]) -> np.ndarray | None:
     return np.asarray(msg.channels[names.index(name)].values, dtype=float)
 
 
-def _layout(msg: Any) -> list[str]:
-    """The channel names of a feature message (VINS-Fusion's six when unnamed)."""
+def _layout(msg: Any) -> list[str] | None:
+    """The channel names of a feature message (VINS-Fusion's six when unnamed), or None
+    for one that cannot take cam1 rows: empty, without ids, with channels of other lengths
+    than the points, or unnamed in another layout."""
+    if not msg.points or any(len(c.values) != len(msg.points) for c in msg.channels):
+        return None
     names = [str(c.name).strip() for c in msg.channels]
     if any(names):
-        if "id" not in names:
-            raise ValueError("--stereo: a feature message has no 'id' channel")
-        return names
-    if len(names) == 6:
-        return list(msgs.VINS_FUSION_ORDER)
-    raise ValueError(f"--stereo: feature messages with {len(names)} unnamed channels cannot "
-                     "take cam1 rows (named channels or the 6-channel VINS-Fusion layout can)")
+        return names if "id" in names else None
+    return list(msgs.VINS_FUSION_ORDER) if len(names) == 6 else None
 
 
 def _groundtruth(stream: list[StreamMessage]) -> Trajectory:
@@ -206,9 +207,13 @@ def add_cam1_to_stream(topics: dict[str, str], stream: list[StreamMessage], cfg:
 
     # The cam0 rows of every image: (track id, normalized xy), usable rows only.
     rows: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []   # ids, xy, row index
-    for i in images:
+    layouts = [_layout(stream[i].msg) for i in images]
+    for i, names in zip(images, layouts):
         msg = stream[i].msg
-        names = _layout(msg)
+        if names is None:
+            rows.append((np.zeros(0, dtype=np.int64), np.zeros((0, 2)),
+                         np.zeros(0, dtype=np.int64)))
+            continue
         ids = _column(msg, "id", names)
         cams = _column(msg, "camera_id", names)
         if cams is not None and np.any(cams[np.isfinite(cams)] != 0):
@@ -253,8 +258,9 @@ def add_cam1_to_stream(topics: dict[str, str], stream: list[StreamMessage], cfg:
         world = np.array([points[int(t)] for t in tracks]).reshape(-1, 3)
         cam1 = matcher.match(int(stamps[k]), R_WB[k], p_WB[k], tracks, world,
                              index[known])
-        out[i] = out[i]._replace(msg=_with_rows(stream[i].msg, cam1, types))
-        written += len(cam1)
+        if layouts[k] is not None:
+            out[i] = out[i]._replace(msg=_with_rows(stream[i].msg, layouts[k], cam1, types))
+            written += len(cam1)
 
     out = _with_camera_info(out, camera1, types, CAM1_INFO in topics)
     if not has_cam1_tf:
@@ -266,7 +272,9 @@ def add_cam1_to_stream(topics: dict[str, str], stream: list[StreamMessage], cfg:
     if "/cam0/camera_info" in topics and CAM1_INFO not in topics:
         topics = _insert_after(topics, "/cam0/camera_info", CAM1_INFO,
                                "sensor_msgs/msg/CameraInfo")
-    return topics, out, Cam1Summary(len(points), len(all_tracks), written)
+    left_alone = sum(names is None and bool(stream[i].msg.points)
+                     for i, names in zip(images, layouts))
+    return topics, out, Cam1Summary(len(points), len(all_tracks), written, left_alone)
 
 
 def _has_cam0(msg: Any) -> bool:
@@ -299,12 +307,11 @@ def _with_camera_info(stream: list[StreamMessage], camera1: CameraModel,
     return out
 
 
-def _with_rows(msg: Any, cam1: SyntheticFrame, types: msgs.MessageTypes) -> Any:
-    """A copy of a cam0 feature message with cam1's rows, each right after the row its
-    ``landmark_ids`` names (the cam0 row index); a ``camera_id`` channel is added if the
-    message has none."""
-    names = _layout(msg)
-    named = any(str(c.name).strip() for c in msg.channels)
+def _with_rows(msg: Any, names: list[str], cam1: SyntheticFrame,
+               types: msgs.MessageTypes) -> Any:
+    """A copy of a cam0 feature message (channels ``names``) with cam1's rows, each right
+    after the row its ``landmark_ids`` names (the cam0 row index); a ``camera_id`` channel
+    is added if the message has none."""
     n = len(msg.points)
     after = np.asarray(cam1.landmark_ids, dtype=np.int64)
     order = np.argsort(np.concatenate([np.arange(n, dtype=float), after + 0.5]),
@@ -320,9 +327,7 @@ def _with_rows(msg: Any, cam1: SyntheticFrame, types: msgs.MessageTypes) -> Any:
         if name in values:
             column[is_cam1] = values[name][slot[is_cam1]]
         channels.append(dataclasses.replace(channel, values=types.float32_seq(column)))
-    if "camera_id" not in names:
-        if not named:
-            raise ValueError("--stereo: unnamed feature channels without camera_id")
+    if "camera_id" not in names:   # named: the unnamed layout taken has one
         channels.append(types.cls("sensor_msgs/msg/ChannelFloat32")(
             name="camera_id", values=types.float32_seq(is_cam1.astype(float))))
     point = types.cls("geometry_msgs/msg/Point32")
