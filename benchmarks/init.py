@@ -4,6 +4,7 @@ near-zero error does not flatter it).
 
     python benchmarks/init.py [--out init.json] [--seeds 1 2] [--duration 20]
     python benchmarks/init.py --cuts MH_01_easy:40 V1_01_easy:15 [--backend isam2]
+    python benchmarks/init.py --stereo ...   (the same flights with stereo tracks)
 
 Each cell is one flight (speed scale, tracks per frame, seed) started in full motion; the
 rest start is the same path with a 3 s rest time-warped in before it. Prints a table and
@@ -30,7 +31,7 @@ from vio_backend.eval.metrics import ate
 from vio_backend.replay import trajectory_of
 from vio_backend.sim import feed
 from vio_backend.sim.bag_maker import euroc_recording, synthetic_recording
-from vio_backend.sim.features import TrackParams
+from vio_backend.sim.features import StereoParams, TrackParams
 from vio_backend.sim.trajectory import NS_PER_S, flight
 
 REST_S = 3.0
@@ -49,7 +50,9 @@ def handover(output, recording) -> tuple[float, float]:
 
 def cell(cfg: Config, speed: float, tracks: int, seed: int, duration: float) -> dict:
     params = TrackParams(target_per_frame=tracks)
-    moving = synthetic_recording(cfg, params, seed, duration, flight(speed, moving_start=True))
+    stereo = StereoParams() if cfg["cameras.count"] > 1 else None
+    moving = synthetic_recording(cfg, params, seed, duration, flight(speed, moving_start=True),
+                                 stereo=stereo)
     estimator = Estimator(cfg)
     wall = time.perf_counter()
     outputs = feed.run(estimator, moving)
@@ -63,9 +66,11 @@ def cell(cfg: Config, speed: float, tracks: int, seed: int, duration: float) -> 
             "time_to_init_s": (outputs[0].estimate.t_ns - moving.frames[0].t_ns) / NS_PER_S,
             "attempts": info.attempts, "attempt_ms": info.duration_ms,
             "scale_sigma": info.scale_sigma, "velocity_error": dv, "gravity_error_deg": tilt,
+            "stereo_pairs": info.stereo_pairs,
             "ate_m": ate(trajectory_of(outputs), moving.groundtruth).rmse_m}
     rested = synthetic_recording(cfg, params, seed, duration + REST_S,
-                                 replace(flight(speed, moving_start=True), rest=(0.0, REST_S)))
+                                 replace(flight(speed, moving_start=True), rest=(0.0, REST_S)),
+                                 stereo=stereo)
     rest_outputs = feed.run(Estimator(cfg), rested)
     after_rest = rested.imu_t_ns[0] + int(REST_S * NS_PER_S)
     row["rest_start_ate_m"] = ate(trajectory_of(
@@ -76,8 +81,10 @@ def cell(cfg: Config, speed: float, tracks: int, seed: int, duration: float) -> 
 
 def cut(cfg: Config, sequence: str, offset_s: float) -> dict:
     """The sequence cut ``offset_s`` in, against the whole sequence's run (seed 1)."""
-    whole = euroc_recording(EUROC / sequence, cfg, TrackParams(), 1)
-    cut_rec = euroc_recording(EUROC / sequence, cfg, TrackParams(), 1, start_offset_s=offset_s)
+    stereo = StereoParams() if cfg["cameras.count"] > 1 else None
+    whole = euroc_recording(EUROC / sequence, cfg, TrackParams(), 1, stereo=stereo)
+    cut_rec = euroc_recording(EUROC / sequence, cfg, TrackParams(), 1, start_offset_s=offset_s,
+                              stereo=stereo)
     whole_outputs = feed.run(Estimator(cfg), whole)
     estimator = Estimator(cfg)
     outputs = feed.run(estimator, cut_rec)
@@ -120,8 +127,11 @@ def main() -> None:
     parser.add_argument("--backend", default="fixed_lag", choices=("isam2", "fixed_lag"))
     parser.add_argument("--cuts", nargs="+", metavar="SEQ:S",
                         help="real-IMU EuRoC sequences cut S s in (see above)")
+    parser.add_argument("--stereo", action="store_true",
+                        help="stereo tracks (cam1 of the default configuration) and a "
+                             "stereo configuration")
     args = parser.parse_args()
-    cfg = Config({"backend": args.backend})
+    cfg = Config({"backend": args.backend, "cameras.count": 2 if args.stereo else 1})
     if args.cuts:
         main_cuts(cfg, args.cuts, args.out)
         return

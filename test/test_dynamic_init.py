@@ -17,12 +17,13 @@ from vio_backend.core.config import Config
 from vio_backend.core.imu_buffer import ImuBuffer
 from vio_backend.core.types import ImuSample
 from vio_backend.sim.bag_maker import Recording, synthetic_recording
-from vio_backend.sim.features import TrackParams
+from vio_backend.sim.features import StereoParams, TrackParams
 from vio_backend.sim.trajectory import NS_PER_S, MotionSpec, Sinusoid
 
 pytestmark = pytest.mark.slow
 
 CFG = Config()
+STEREO = Config({"cameras.count": 2})
 WINDOW_START_S = 5.0  # the default motion's ramp ends at 4 s
 WINDOW_S = 3.0  # frames offered to the initializer
 
@@ -35,20 +36,22 @@ def scaled_motion(speed_scale: float) -> MotionSpec:
 
 
 def window(spec: MotionSpec, seed: int, tracks: int = 100, outliers: float = 0.0,
-           imu_noise: bool = True, pixel_noise: float = 1.0):
+           imu_noise: bool = True, pixel_noise: float = 1.0, stereo: bool = False,
+           window_s: float = WINDOW_S):
     """The recording, an IMU buffer holding it and the initializer's frames from
-    WINDOW_START_S on."""
+    WINDOW_START_S on (with ``stereo``, cam1's rows too)."""
     recording = synthetic_recording(CFG, TrackParams(target_per_frame=tracks,
                                                      outlier_fraction=outliers,
                                                      pixel_noise=pixel_noise),
                                     seed, duration_s=WINDOW_START_S + WINDOW_S + 1.0, spec=spec,
-                                    imu_noise=imu_noise)
+                                    imu_noise=imu_noise,
+                                    stereo=StereoParams() if stereo else None)
     buffer = ImuBuffer()
     for t, acc, gyro in zip(recording.imu_t_ns, recording.imu_acc, recording.imu_gyro):
         buffer.add(ImuSample(int(t), acc, gyro))
     t0 = recording.imu_t_ns[0] + int(WINDOW_START_S * NS_PER_S)
     frames = [f.to_feature_frame() for f in recording.frames
-              if t0 <= f.t_ns <= t0 + int(WINDOW_S * NS_PER_S)]
+              if t0 <= f.t_ns <= t0 + int(window_s * NS_PER_S)]
     return recording, buffer, dynamic_init.select_frames(frames)
 
 
@@ -174,3 +177,45 @@ def test_too_few_frames_are_refused():
     _, buffer, frames = window(scaled_motion(1.0), seed=1)
     result = dynamic_init.initialize(frames[:3], buffer, CFG)
     assert not result.ok and result.reason == "only 3 frames in the window"
+
+
+@pytest.mark.parametrize("seed", [1, 2, 3])
+def test_stereo_depth_sets_the_scale_of_a_short_window(seed):
+    """With stereo the scale comes from the baseline, not from acceleration: on a 1.5 s
+    window of the slow flight (which mono cannot scale: refused, or far off) the start is
+    accepted, its scale error (over the window's 0.3-0.5 m) covered by the refinement's
+    sigma, which is a few times smaller than mono's."""
+    spec = scaled_motion(0.5)
+    recording, buffer, frames = window(spec, seed, stereo=True, window_s=1.5)
+    result = dynamic_init.initialize(frames, buffer, STEREO)
+    assert result.ok, result.reason
+    e = errors(result, recording)
+    print(seed, {k: round(v, 4) for k, v in e.items()}, result.figures)
+    assert result.figures.stereo_pairs >= 100
+    assert e["scale"] < 3.0 * result.figures.scale_sigma
+    assert result.figures.scale_sigma < 0.02
+    assert e["gravity_deg"] < 1.0
+    assert e["velocity"] < 3.0 * e["velocity_sigma"]
+    mono = dynamic_init.initialize([f.subset(f.camera_ids == 0) for f in frames], buffer, CFG)
+    assert mono.figures.stereo_pairs == 0
+    assert not mono.ok or mono.figures.scale_sigma > 3 * result.figures.scale_sigma, (
+        mono.figures)
+
+
+def test_stereo_scale_ignores_left_right_mismatches():
+    """A fifth of the cam1 rows at a wrong disparity (a mismatch along the epipolar line)
+    leave the stereo scale where it was."""
+    recording, buffer, frames = window(scaled_motion(1.0), 1, stereo=True, window_s=1.5)
+    rng = np.random.default_rng(0)
+    moved = []
+    for f in frames:
+        xy = f.xy.copy()
+        cam1 = np.flatnonzero(f.camera_ids == 1)
+        bad = cam1[rng.random(len(cam1)) < 0.2]
+        xy[bad, 0] += rng.uniform(10.0, 40.0, len(bad)) / STEREO.K[0, 0]
+        moved.append(replace(f, xy=xy))
+    clean = dynamic_init.initialize(frames, buffer, STEREO)
+    faulty = dynamic_init.initialize(moved, buffer, STEREO)
+    assert clean.ok and faulty.ok, (clean.reason, faulty.reason)
+    assert faulty.figures.scale == pytest.approx(clean.figures.scale, rel=0.01)
+    assert abs(errors(faulty, recording)["scale"] - errors(clean, recording)["scale"]) < 0.01

@@ -14,6 +14,11 @@ projection factors from ``SmartFactorBuilder``), a gauge prior (position and yaw
 first state) and a weak bias prior. Its marginal covariance of the newest state is what
 the backend's priors are built from, so the handover is as uncertain as the data says.
 
+With a stereo rig the scale is not left to the IMU: the depth of the points both cameras
+see in a window frame, over their depth in the SfM, gives metres per SfM unit
+(``stereo_scale``), the alignment holds it, and the refinement's factors take the cam1
+observations too, so the window's metric scale is what the baseline says.
+
 The world is gravity-aligned (z up) and its yaw is the rest start's convention: the first
 body's "up" is carried onto +z by the shortest arc (``gravity_aligned_rotation``); the
 first body sits at the origin.
@@ -71,6 +76,12 @@ ROLL_PITCH_SIGMA = 0.5
 GYRO_BIAS_SIGMA = 0.02  # [rad/s] around the aligned value
 REFINE_ITERATIONS = 10
 MIN_TRACK_OBSERVATIONS = 3
+# Stereo scale: pairs whose rays meet at less than this angle carry no depth (0.2 deg is
+# 30 m at EuRoC's 11 cm baseline), and at least this many pairs make a scale; a pair's
+# depth ratio further than STEREO_RATIO_GATE from the median is a left-right mismatch.
+MIN_STEREO_ANGLE_DEG = 0.2
+MIN_STEREO_PAIRS = 10
+STEREO_RATIO_GATE = 0.2
 
 
 @dataclass(frozen=True)
@@ -98,6 +109,7 @@ class InitFigures:
     rotation_residual_deg: float = 0.0
     scale_sigma: float = 0.0  # relative, from the refinement's marginal
     duration_ms: float = 0.0
+    stereo_pairs: int = 0  # (point, frame) pairs whose stereo depth set the scale
 
 
 @dataclass(frozen=True)
@@ -140,7 +152,8 @@ def initialize(frames: Sequence[FeatureFrame], imu: ImuBuffer, cfg: Config) -> D
     if len(frames) < 4:
         return refuse(f"only {len(frames)} frames in the window")
     K = cfg.K
-    structure = sfm.solve(frames, K, cfg["camera.pixel_sigma"])
+    cam0 = [_camera_rows(frame, 0) for frame in frames]
+    structure = sfm.solve(cam0, K, cfg["camera.pixel_sigma"])
     figures = InitFigures(structure.parallax_px, structure.pair_inliers,
                           len(structure.observations), structure.reprojection_px)
     if not structure.ok:
@@ -148,17 +161,25 @@ def initialize(frames: Sequence[FeatureFrame], imu: ImuBuffer, cfg: Config) -> D
     windows = [imu.window(a.t_ns, b.t_ns) for a, b in zip(frames[:-1], frames[1:])]
     params = make_params(cfg)
     gravity = cfg["imu.gravity"]
-    alignment = align(structure.R_lc, structure.p_lc, windows, params, cfg.T_BC, gravity)
+    cam1: dict[int, dict[int, np.ndarray]] = {}
+    stereo = None
+    if cfg["cameras.count"] > 1:
+        cam1 = sfm.pixel_tracks([_camera_rows(frame, 1) for frame in frames], K)
+        stereo = stereo_scale(structure, cam0, [_camera_rows(f, 1) for f in frames],
+                              cfg.camera_T_BC(0), cfg.camera_T_BC(1))
+    alignment = align(structure.R_lc, structure.p_lc, windows, params, cfg.T_BC, gravity,
+                      None if stereo is None else stereo[:2])
     figures = InitFigures(structure.parallax_px, structure.pair_inliers,
                           len(structure.observations), structure.reprojection_px,
                           alignment.scale, alignment.scale_std, alignment.gravity_norm_error,
-                          alignment.residual, alignment.rotation_residual_deg)
+                          alignment.residual, alignment.rotation_residual_deg,
+                          stereo_pairs=0 if stereo is None else stereo[2])
     why = _judge(alignment)
     if why:
         return refuse(why)
     guess = _world_states(frames, structure, alignment, cfg.T_BC)
     try:
-        states, joint, bias_cov = _refine(guess, structure, windows, params, cfg)
+        states, joint, bias_cov = _refine(guess, structure, cam1, windows, params, cfg)
     except RuntimeError as exc:  # GTSAM: indeterminate system, cheirality
         return refuse(f"refinement failed: {exc}")
     if not np.all(np.isfinite(joint)) or np.linalg.norm(states[-1].velocity) > MAX_SPEED:
@@ -172,6 +193,61 @@ def initialize(frames: Sequence[FeatureFrame], imu: ImuBuffer, cfg: Config) -> D
         return refuse(f"velocity not observable enough (sigma {velocity_sigma:.2f} m/s)")
     return DynamicInit(True, "initialized in motion", _timed(figures, start), states, joint,
                        bias_cov)
+
+
+def _camera_rows(frame: FeatureFrame, camera: int) -> FeatureFrame:
+    cams = np.asarray(frame.camera_ids)
+    return frame if not cams.any() and camera == 0 else frame.subset(cams == camera)
+
+
+def stereo_scale(structure: sfm.SfmResult, cam0: list[FeatureFrame],
+                 cam1: list[FeatureFrame], T_BC0: np.ndarray,
+                 T_BC1: np.ndarray) -> tuple[float, float, int] | None:
+    """Metres per SfM unit from stereo depth, its relative deviation and the pairs it came
+    from; None with fewer than ``MIN_STEREO_PAIRS``. For every SfM point that both
+    cameras see in a window frame, the depth along cam0's ray where it meets cam1's
+    (metric) over the point's depth in that frame of the SfM: the median of the ratios,
+    those within ``STEREO_RATIO_GATE`` of it kept (a left-right mismatch lands anywhere)."""
+    T_01 = np.linalg.inv(T_BC0) @ T_BC1  # cam1 in cam0's frame
+    R_01, t_01 = T_01[:3, :3], T_01[:3, 3]
+    ratios = []
+    for k, (left, right) in enumerate(zip(cam0, cam1)):
+        if not len(right):
+            continue
+        ids0 = np.asarray(left.ids)
+        order = np.argsort(ids0)
+        ids1 = np.asarray(right.ids)
+        at = order[np.minimum(np.searchsorted(ids0, ids1, sorter=order), len(order) - 1)] \
+            if len(ids0) else np.zeros(0, dtype=int)
+        both = [(i, int(j)) for i, j in enumerate(at)
+                if len(ids0) and ids0[j] == ids1[i] and int(ids1[i]) in structure.points]
+        if not both:
+            continue
+        rows1, rows0 = np.array([b[0] for b in both]), np.array([b[1] for b in both])
+        d0 = np.c_[np.asarray(left.xy)[rows0], np.ones(len(rows0))]
+        d1 = np.c_[np.asarray(right.xy)[rows1], np.ones(len(rows1))] @ R_01.T
+        # least squares l0 d0 - l1 d1 = t_01 for the two ray lengths
+        a, b, c = np.sum(d0 * d0, 1), -np.sum(d0 * d1, 1), np.sum(d1 * d1, 1)
+        r0, r1 = d0 @ t_01, -(d1 @ t_01)
+        det = a * c - b * b
+        depth0 = (c * r0 - b * r1) / np.where(det > 0, det, np.inf)
+        depth1 = (a * r1 - b * r0) / np.where(det > 0, det, np.inf)
+        cosine = np.sum(d0 * d1, 1) / np.sqrt(a * c)
+        angle = np.degrees(np.arccos(np.clip(cosine, -1.0, 1.0)))
+        points = np.array([structure.points[int(ids1[i])] for i in rows1])
+        sfm_depth = (points - structure.p_lc[k]) @ structure.R_lc[k][:, 2]
+        ok = (angle >= MIN_STEREO_ANGLE_DEG) & (depth0 > 0) & (depth1 > 0) & (sfm_depth > 0)
+        ratios.extend(depth0[ok] / sfm_depth[ok])
+    if len(ratios) < MIN_STEREO_PAIRS:
+        return None
+    ratios = np.asarray(ratios)
+    median = float(np.median(ratios))
+    kept = ratios[np.abs(ratios / median - 1.0) <= STEREO_RATIO_GATE]
+    if len(kept) < MIN_STEREO_PAIRS:
+        return None
+    scale = float(np.median(kept))
+    spread = 1.4826 * float(np.median(np.abs(kept - scale))) / scale
+    return scale, spread / np.sqrt(len(kept)), len(kept)
 
 
 def _timed(figures: InitFigures, start: float) -> InitFigures:
@@ -223,15 +299,20 @@ def _world_states(frames: list[FeatureFrame], structure: sfm.SfmResult,
             for frame, R, p, v in zip(frames, R_lb, p_lb, alignment.velocities_l)]
 
 
-def _refine(guess: list[InitState], structure: sfm.SfmResult, windows: list,
+def _refine(guess: list[InitState], structure: sfm.SfmResult,
+            cam1: dict[int, dict[int, np.ndarray]], windows: list,
             params: gtsam.PreintegrationCombinedParams, cfg: Config
             ) -> tuple[list[InitState], np.ndarray, np.ndarray]:
     """Batch LM over the window from the aligned guess; the refined states and the
-    newest state's marginals. Observations the solution reprojects beyond
-    ``tracks.outlier_gate_sigma`` are dropped and the window solved once more: the SfM's
-    RANSAC thresholds (several pixels) let wrong matches through that still pull the
-    scale (10 % outliers moved it by 2.4 sigma before this)."""
-    observations = structure.observations
+    newest state's marginals. The SfM's inlier tracks take their cam1 observations
+    (``cam1``: track id -> {frame index: pixel}) too. Observations the solution
+    reprojects beyond ``tracks.outlier_gate_sigma`` are dropped and the window solved
+    once more: the SfM's RANSAC thresholds (several pixels) let wrong matches through
+    that still pull the scale (10 % outliers moved it by 2.4 sigma before this)."""
+    observations = {
+        track_id: {**{(k, 0): uv for k, uv in seen.items()},
+                   **{(k, 1): uv for k, uv in cam1.get(track_id, {}).items()}}
+        for track_id, seen in structure.observations.items()}
     graph, values = window_graph(guess, observations, windows, params, cfg)
     result = _optimize(graph, values)
     kept = _gated(observations, result, SmartFactorBuilder(cfg), cfg["tracks.outlier_gate_sigma"])
@@ -253,27 +334,34 @@ def _optimize(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values) -> gtsam.
     return gtsam.LevenbergMarquardtOptimizer(graph, values, lm).optimize()
 
 
-def _gated(observations: dict[int, dict[int, np.ndarray]], values: gtsam.Values,
-           builder: SmartFactorBuilder, gate: float) -> dict[int, dict[int, np.ndarray]]:
+Views = dict[int, dict[tuple[int, int], np.ndarray]]  # track -> (frame, camera) -> pixel
+
+
+def _track(track_id: int, seen: dict[tuple[int, int], np.ndarray]) -> Track:
+    views = sorted(seen)
+    return Track(track_id, keyframes=[k for k, _ in views], uv=[seen[v] for v in views],
+                 cams=[c for _, c in views])
+
+
+def _gated(observations: Views, values: gtsam.Values, builder: SmartFactorBuilder,
+           gate: float) -> Views:
     """Each track's observations within ``gate`` whitened pixels of the refined solution
     (a track that cannot be triangulated keeps none)."""
-    kept: dict[int, dict[int, np.ndarray]] = {}
+    kept: Views = {}
     for track_id, seen in observations.items():
         if len(seen) < MIN_TRACK_OBSERVATIONS:
             continue
-        frames = sorted(seen)
-        check = builder.reprojection(Track(track_id, keyframes=frames,
-                                           uv=[seen[k] for k in frames]), values)
+        views = sorted(seen)
+        check = builder.reprojection(_track(track_id, seen), values)
         if check.point_W is None:
             continue
-        inside = {k: seen[k] for k, error in zip(frames, check.whitened) if error <= gate}
+        inside = {v: seen[v] for v, error in zip(views, check.whitened) if error <= gate}
         if len(inside) >= MIN_TRACK_OBSERVATIONS:
             kept[track_id] = inside
     return kept
 
 
-def window_graph(guess: list[InitState], observations: dict[int, dict[int, np.ndarray]],
-                 windows: list,
+def window_graph(guess: list[InitState], observations: Views, windows: list,
                  params: gtsam.PreintegrationCombinedParams, cfg: Config
                  ) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values]:
     """The refinement's factors and the aligned guess as values: IMU factors between
@@ -291,9 +379,7 @@ def window_graph(guess: list[InitState], observations: dict[int, dict[int, np.nd
     builder = SmartFactorBuilder(cfg)
     for track_id, seen in observations.items():
         if len(seen) >= MIN_TRACK_OBSERVATIONS:
-            frames = sorted(seen)
-            graph.add(builder.build(Track(track_id, keyframes=frames,
-                                          uv=[seen[k] for k in frames])))
+            graph.add(builder.build(_track(track_id, seen)))
     R0 = guess[0].pose.rotation().matrix()
     rotation_world = np.diag([ROLL_PITCH_SIGMA**2, ROLL_PITCH_SIGMA**2, GAUGE_SIGMA**2])
     pose_cov = np.zeros((6, 6))

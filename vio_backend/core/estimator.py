@@ -250,7 +250,7 @@ class Estimator:
             check = self.rest.check(t_ns[keep], acc[keep], gyro[keep])
             if check.at_rest:
                 return self._start_at_rest(frame, check)
-        self._init_frames.append(_cam0(frame))
+        self._init_frames.append(frame)
         while frame.t_ns - self._init_frames[0].t_ns > dynamic_init.WINDOW_SPAN_NS:
             self._init_frames.popleft()
         motion_reason = ""
@@ -339,7 +339,7 @@ class Estimator:
             "motion", frame.t_ns, self._waited_s(frame), figures.scale, figures.scale_sigma,
             figures.gravity_norm_error, figures.alignment_residual, figures.pair_inliers,
             figures.tracks, (window[-1].t_ns - window[0].t_ns) * 1e-9, self._motion_attempts,
-            figures.duration_ms)
+            figures.duration_ms, figures.stereo_pairs)
         self._backend = self._backend_factory(self.cfg)
         self._apply_effort()
         self._next_index = 0

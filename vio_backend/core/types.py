@@ -166,7 +166,8 @@ class InitInfo:
     The alignment figures are those of a moving start (None after a rest start): the
     metric scale [m per SfM unit] and its relative sigma from the refinement, the relative
     error of the free linear fit's |g|, the RMS alignment residual, the inliers of the
-    two-view pair, the tracks of the window, its length, and the attempts it took.
+    two-view pair, the tracks of the window, its length, the attempts it took, and with
+    stereo the (point, frame) pairs whose depth set the scale (0: the IMU set it).
     """
 
     mode_used: str
@@ -181,3 +182,4 @@ class InitInfo:
     window_s: float | None = None
     attempts: int | None = None
     duration_ms: float | None = None
+    stereo_pairs: int | None = None

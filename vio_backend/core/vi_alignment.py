@@ -141,13 +141,16 @@ def tangent_basis(g: np.ndarray) -> np.ndarray:
 
 
 def refine_gravity(R_lb: np.ndarray, p_lc: np.ndarray, pims: list, p_BC: np.ndarray,
-                   g0: np.ndarray, magnitude: float
+                   g0: np.ndarray, magnitude: float, scale: float | None = None
                    ) -> tuple[np.ndarray, np.ndarray, float, float, float]:
     """Step 3: gravity of known magnitude near ``g0``; returns velocities, gravity, scale,
     the RMS residual of the last solve and the scale's relative standard deviation
     (residual variance times (AᵀA)⁻¹: a window without acceleration leaves the scale
-    free, and a fit can then land on any value, even near zero)."""
+    free, and a fit can then land on any value, even near zero). A known ``scale`` (from
+    stereo depth) is held: only velocities and gravity are solved, and its deviation is
+    returned as 0 (the caller knows its own)."""
     n = len(R_lb)
+    known = scale
     g = magnitude * g0 / np.linalg.norm(g0)
     residual = np.inf
     for _ in range(GRAVITY_ITERATIONS):
@@ -156,11 +159,17 @@ def refine_gravity(R_lb: np.ndarray, p_lc: np.ndarray, pims: list, p_BC: np.ndar
         for i, block in enumerate(g_blocks):
             A[6 * i:6 * i + 6, 3 * n:3 * n + 2] = block @ basis
             y[6 * i:6 * i + 6] -= block @ g
+        if known is not None:
+            y -= A[:, -1] * known
+            A = A[:, :-1]
         x = np.linalg.lstsq(A, y, rcond=None)[0]
         residual = float(np.sqrt(np.mean((A @ x - y) ** 2)))
         g = g + basis @ x[3 * n:3 * n + 2]
         g = magnitude * g / np.linalg.norm(g)
-        velocities, scale = x[:3 * n].reshape(n, 3), float(x[-1])
+        velocities = x[:3 * n].reshape(n, 3)
+        scale = float(x[-1]) if known is None else float(known)
+    if known is not None:
+        return velocities, g, scale, residual, 0.0
     dof = max(len(y) - len(x), 1)
     variance = float(np.sum((A @ x - y) ** 2)) / dof
     scale_var = variance * np.linalg.pinv(A.T @ A)[-1, -1]
@@ -169,9 +178,10 @@ def refine_gravity(R_lb: np.ndarray, p_lc: np.ndarray, pims: list, p_BC: np.ndar
 
 def align(R_lc: np.ndarray, p_lc: np.ndarray, windows: list[ImuWindow],
           params: gtsam.PreintegrationCombinedParams, T_BC: np.ndarray,
-          gravity: float) -> Alignment:
+          gravity: float, scale: tuple[float, float] | None = None) -> Alignment:
     """Steps 1-3 for the camera poses of one SfM window and the IMU between its frames
-    (``windows[i]`` spans frames i and i+1)."""
+    (``windows[i]`` spans frames i and i+1). ``scale``: a known metric scale and its
+    relative deviation (from stereo depth), held in step 3 instead of solved for."""
     R_lb = body_rotations(R_lc, T_BC)
     p_BC = T_BC[:3, 3]
     gyro_bias, rotation_residual = solve_gyro_bias(R_lb, windows, params)
@@ -179,7 +189,9 @@ def align(R_lc: np.ndarray, p_lc: np.ndarray, windows: list[ImuWindow],
     pims = [preintegrate(params, bias, *window) for window in windows]
     _, g_free, _ = linear_alignment(R_lb, p_lc, pims, p_BC)
     norm_error = abs(np.linalg.norm(g_free) - gravity) / gravity
-    velocities, g, scale, residual, scale_std = refine_gravity(R_lb, p_lc, pims, p_BC,
-                                                               g_free, gravity)
-    return Alignment(scale, g, velocities, gyro_bias, pims, float(norm_error), residual,
+    velocities, g, found, residual, scale_std = refine_gravity(
+        R_lb, p_lc, pims, p_BC, g_free, gravity, None if scale is None else scale[0])
+    if scale is not None:
+        scale_std = scale[1]
+    return Alignment(found, g, velocities, gyro_bias, pims, float(norm_error), residual,
                      scale_std, rotation_residual)

@@ -390,5 +390,6 @@ def _init_values(info: InitInfo | None) -> list[tuple[str, Any]]:
                    ("init_gravity_norm_error", f"{info.gravity_norm_error:.4f}"),
                    ("init_alignment_residual", f"{info.alignment_residual:.4f}"),
                    ("init_pair_inliers", info.pair_inliers),
-                   ("init_tracks", info.tracks)]
+                   ("init_tracks", info.tracks),
+                   ("init_scale_from", "stereo" if info.stereo_pairs else "imu")]
     return values
