@@ -79,3 +79,11 @@ def test_stereo_rig_without_baseline_is_refused():
     with pytest.raises(ConfigError, match="camera1.T_BC.*needs a baseline"):
         Config({"cameras.count": 2, "camera1.T_BC": Config()["camera.T_BC"]})
     Config({"camera1.T_BC": Config()["camera.T_BC"]})  # unused with one camera
+
+
+def test_config_error_survives_pickling():
+    import pickle
+
+    error = pickle.loads(pickle.dumps(ConfigError("imu.gravity", "must be finite")))
+    assert (error.name, error.reason) == ("imu.gravity", "must be finite")
+    assert str(error) == "parameter 'imu.gravity': must be finite"

@@ -27,6 +27,10 @@ class ConfigError(ValueError):
         self.name = name
         self.reason = reason
 
+    def __reduce__(self) -> tuple[type, tuple[str, str]]:
+        # so that it crosses a process boundary (a worker pool) intact
+        return type(self), (self.name, self.reason)
+
 
 @dataclass(frozen=True)
 class ParamSpec:
@@ -192,6 +196,11 @@ PARAMETERS: tuple[ParamSpec, ...] = (
        "refused [m].", min=0.0),
     _p("tracks.max_observations", 60, "Oldest observations beyond this are dropped from a track.",
        min=2, max=1000),
+    _p("tracks.max_second_camera_observations", 3, "With two cameras: a track takes cam1 "
+       "observations while it holds fewer than this many (its cam0 ones are always taken). "
+       "The first keyframes' pairs fix the point's metric depth; each more one costs as "
+       "much in the smart factor as a keyframe more, and a smart factor's linearization "
+       "grows steeply past about 25 observations.", min=0, max=1000),
     _p("tracks.outlier_gate_sigma", 4.0, "Observations whose whitened reprojection error exceeds "
        "this [sigma] are removed from their track.", min=0.5),
     _p("tracks.landmark_distance_threshold_m", 40.0, "Triangulations farther than this are "

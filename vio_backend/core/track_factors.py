@@ -65,7 +65,8 @@ class TrackFactors:
     def __init__(self, cfg: Config, stats: EstimatorStats) -> None:
         self.cfg = cfg
         self.stats = stats
-        self.tracks = TrackManager(cfg["tracks.max_observations"])
+        self.tracks = TrackManager(cfg["tracks.max_observations"],
+                                   cfg["tracks.max_second_camera_observations"])
         self.smart = SmartFactorBuilder(cfg)
         self.remove_next: list[int] = []  # factors the gates took out, removed next update
         # tracks that ended with factors still in the window: a smart one still becomes a
