@@ -87,3 +87,8 @@ def test_config_error_survives_pickling():
     error = pickle.loads(pickle.dumps(ConfigError("imu.gravity", "must be finite")))
     assert (error.name, error.reason) == ("imu.gravity", "must be finite")
     assert str(error) == "parameter 'imu.gravity': must be finite"
+
+
+def test_stereo_with_jacobian_linearization_is_refused():
+    with pytest.raises(ConfigError, match="tracks.linearization.*HESSIAN only"):
+        Config({"cameras.count": 2, "tracks.linearization": "JACOBIAN_Q"})

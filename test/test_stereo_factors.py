@@ -214,3 +214,22 @@ def test_at_rest_mono_tracks_never_join():
     outputs, _ = _run(MONO)
     assert len(outputs) > 5
     assert max(o.tracks_in_graph for o in outputs) == 0
+
+
+@pytest.mark.parametrize("mode", ["JACOBIAN_Q", "JACOBIAN_SVD"])
+def test_jacobian_linearization_keeps_the_mono_smart_factor(mode):
+    """The rig factor linearizes to a Hessian only; with one camera the Jacobian modes
+    still work, with the mono smart factor, and grow in place."""
+    builder = SmartFactorBuilder(Config({"tracks.linearization": mode}))
+    poses = _poses(4)
+    track = Track(1)
+    for kf, pose in enumerate(poses[:3]):
+        xy, uv = _observe(builder, pose, POINT, 0)
+        track.add(kf, xy, uv)
+    factor = builder.build(track)
+    assert isinstance(factor, gtsam.SmartProjectionPoseFactorCal3_S2)
+    xy, uv = _observe(builder, poses[3], POINT, 0)
+    builder.grow(factor, [uv + 0.5], [3], [0])
+    assert len(factor.keys()) == 4
+    assert factor.error(_values(poses)) > 0.01
+    assert factor.linearize(_values(poses)) is not None

@@ -196,11 +196,6 @@ PARAMETERS: tuple[ParamSpec, ...] = (
        "refused [m].", min=0.0),
     _p("tracks.max_observations", 60, "Oldest observations beyond this are dropped from a track.",
        min=2, max=1000),
-    _p("tracks.max_second_camera_observations", 3, "With two cameras: a track takes cam1 "
-       "observations while it holds fewer than this many (its cam0 ones are always taken). "
-       "The first keyframes' pairs fix the point's metric depth; each more one costs as "
-       "much in the smart factor as a keyframe more, and a smart factor's linearization "
-       "grows steeply past about 25 observations.", min=0, max=1000),
     _p("tracks.outlier_gate_sigma", 4.0, "Observations whose whitened reprojection error exceeds "
        "this [sigma] are removed from their track.", min=0.5),
     _p("tracks.landmark_distance_threshold_m", 40.0, "Triangulations farther than this are "
@@ -377,6 +372,9 @@ class Config:
             w, h = self[f"{prefix}.resolution"]
             if w <= 0 or h <= 0:
                 raise ConfigError(f"{prefix}.resolution", f"must be > 0, got {w} x {h}")
+        if self["cameras.count"] > 1 and self["tracks.linearization"] != "HESSIAN":
+            raise ConfigError("tracks.linearization", "a stereo rig's smart factors "
+                              "(SmartProjectionRigFactor) linearize to HESSIAN only")
         if self["cameras.count"] > 1:
             baseline = np.linalg.norm(self.camera_T_BC(1)[:3, 3] - self.T_BC[:3, 3])
             if baseline < 1e-3:

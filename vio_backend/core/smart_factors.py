@@ -9,7 +9,9 @@ thresholds below are pixels too.
 Every track's factor is a ``SmartProjectionRigFactor`` over the rig's cameras (cam0 alone,
 or cam0 and cam1), each with its own ``body_P_sensor``; each observation names its pose and
 its camera, so one keyframe may hold two observations of one point. With one camera it is
-the mono smart factor exactly (same error and linearization; ``test_smart_factors``).
+the mono smart factor exactly (same error and linearization; ``test_stereo_factors``).
+The rig factor linearizes to a Hessian only, so the Jacobian modes keep the mono smart
+factor (and one camera).
 All cameras share cam0's pixel calibration: observations arrive as normalized coordinates,
 so a camera's own focal length would only rescale what one pixel of noise means (by 0.3 %
 between EuRoC's two cameras), and the batch triangulation of the gates stays one array
@@ -78,6 +80,7 @@ class SmartFactorBuilder:
         for body_P_cam in self.body_P_cams:
             self.rig.push_back(gtsam.PinholePoseCal3_S2(body_P_cam, self.K))
         self.params = make_params(cfg)
+        self.hessian = cfg["tracks.linearization"] == "HESSIAN"
         # the same thresholds for the gates' own triangulation (triangulation.py)
         self.rank_tolerance = cfg["tracks.rank_tolerance"]
         self.max_distance_m = cfg["tracks.landmark_distance_threshold_m"]
@@ -91,12 +94,28 @@ class SmartFactorBuilder:
     def num_cameras(self) -> int:
         return len(self.body_P_cams)
 
-    def build(self, track: Track) -> gtsam.SmartProjectionRigFactorPinholePoseCal3_S2:
-        factor = gtsam.SmartProjectionRigFactorPinholePoseCal3_S2(self.noise, self.rig,
-                                                                  self.params)
-        for kf, uv, cam in zip(track.keyframes, track.uv, track.cams):
-            factor.add(uv, X(kf), cam)
+    def build(self, track: Track) -> gtsam.NonlinearFactor:
+        """The track's smart factor: the rig factor, or with Jacobian linearization (which
+        the rig factor refuses) the mono smart factor; the configuration allows that with
+        one camera only."""
+        if self.hessian:
+            factor = gtsam.SmartProjectionRigFactorPinholePoseCal3_S2(self.noise, self.rig,
+                                                                      self.params)
+        else:
+            factor = gtsam.SmartProjectionPoseFactorCal3_S2(self.noise, self.K,
+                                                            self.body_P_cams[0], self.params)
+        self.grow(factor, track.uv, track.keyframes, track.cams)
         return factor
+
+    def grow(self, factor: gtsam.NonlinearFactor, uv: list[np.ndarray], keyframes: list[int],
+             cams: list[int]) -> None:
+        """Add observations to a track's smart factor."""
+        if self.hessian:
+            for kf, pixel, cam in zip(keyframes, uv, cams):
+                factor.add(pixel, X(kf), cam)
+        else:
+            for kf, pixel in zip(keyframes, uv):
+                factor.add(pixel, X(kf))
 
     def reprojection(self, track: Track, values: gtsam.Values) -> Reprojection:
         """Triangulate the track at ``values`` and whiten each observation's residual."""

@@ -65,8 +65,7 @@ class TrackFactors:
     def __init__(self, cfg: Config, stats: EstimatorStats) -> None:
         self.cfg = cfg
         self.stats = stats
-        self.tracks = TrackManager(cfg["tracks.max_observations"],
-                                   cfg["tracks.max_second_camera_observations"])
+        self.tracks = TrackManager(cfg["tracks.max_observations"])
         self.smart = SmartFactorBuilder(cfg)
         self.remove_next: list[int] = []  # factors the gates took out, removed next update
         # tracks that ended with factors still in the window: a smart one still becomes a
@@ -253,9 +252,8 @@ class TrackFactors:
                 elif track.dirty and in_place and track.factor is not None:
                     new = slice(track.factor_len, None)
                     keys = list(dict.fromkeys(X(kf) for kf in track.keyframes[new]))
-                    for kf, uv, cam in zip(track.keyframes[new], track.uv[new],
-                                           track.cams[new]):
-                        track.factor.add(uv, X(kf), cam)
+                    self.smart.grow(track.factor, track.uv[new], track.keyframes[new],
+                                    track.cams[new])
                     track.factor_len, track.dirty = len(track), False
                     grown.append((track, keys))
                 elif track.dirty:

@@ -117,16 +117,14 @@ class Track:
 class TrackManager:
     """All live tracks, keyed by id, and which of them are in the graph."""
 
-    def __init__(self, max_observations: int, max_second_camera: int = 0) -> None:
+    def __init__(self, max_observations: int) -> None:
         self.tracks: dict[int, Track] = {}
         self.max_observations = max_observations
-        self.max_second_camera = max_second_camera
 
     def observe_keyframe(self, kf: int, frame: FeatureFrame, uv: np.ndarray,
                          selected: np.ndarray) -> list[Track]:
         """Record the selected features of a keyframe (``uv``: their pixels); tracks not
-        seen end. A cam1 row is recorded while its track holds fewer than
-        ``max_second_camera`` cam1 observations.
+        seen end.
 
         Returns the tracks that ended in this frame, so the caller can stop feeding them.
         """
@@ -136,8 +134,6 @@ class TrackManager:
             track = self.tracks.get(tid)
             if track is None:
                 track = self.tracks[tid] = Track(tid)
-            if cams[i] and sum(track.cams) >= self.max_second_camera:
-                continue
             track.add(kf, frame.xy[i], uv[i], int(cams[i]))
             track.keep_newest(self.max_observations)
         present = set(int(t) for t in frame.ids)
