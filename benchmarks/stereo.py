@@ -3,6 +3,7 @@
     python benchmarks/stereo.py [--seeds 10] [--duration 30] [--backend fixed_lag ...]
                                 [--no-bag] [--euroc V1_02_medium ...] [--workers 2]
                                 [--json out.json]
+    python benchmarks/stereo.py --speed 5 [--backend fixed_lag] [--json out.json]
 
 Every input is a stereo recording; "mono" is the same recording with ``cameras.count`` 1,
 which uses exactly its cam0 rows (the simulator draws cam1 from a stream of its own, so a
@@ -11,8 +12,12 @@ stereo recording's cam0 rows are those of the monocular one). Inputs:
   10 % of the features per image without a cam1 match),
 - the bundled stereo bag (``bags/mh01_stereo_features``, replayed as a host would),
 - real-IMU EuRoC sequences from shared/data with synthesized stereo tracks (``--euroc``).
-The time per keyframe of the two runs of one input is a paired ratio (stereo / mono);
-run with ``--workers 1`` on a quiet machine for timing figures.
+The time per keyframe of the two runs of one input is a paired ratio (stereo / mono).
+
+``--speed N`` measures only time: the bundled stereo bag replayed N times with one camera
+and N times with two, alternating, one at a time (run it on a quiet machine): medians of
+the real-time factor and of the per-keyframe p50 and p99, and the median of the paired
+p50 ratios.
 """
 from __future__ import annotations
 
@@ -74,6 +79,34 @@ def run_one(job: tuple[str, str, str, int, float]) -> dict:
             "keyframes": len(outputs), "nees": nees}
 
 
+def speed(runs: int, backend: str) -> dict:
+    """Alternating mono / stereo replays of the bundled stereo bag (see the docstring)."""
+    rows: dict[int, list[dict]] = {1: [], 2: []}
+    for i in range(runs):
+        for cameras in (1, 2):
+            cfg = load_config(default_config_path(), {"backend": backend,
+                                                      "cameras.count": cameras})
+            with tempfile.TemporaryDirectory() as out:
+                m = run_replay(STEREO_BAG, out, cfg, stream=None).metrics
+            rows[cameras].append({"realtime_factor": m["realtime_factor"],
+                                  "p50_ms": m["keyframe_update_ms"]["p50"],
+                                  "p99_ms": m["keyframe_update_ms"]["p99"],
+                                  "ate_m": m["ate_rmse_m"]})
+            print(f"run {i + 1}, {cameras} camera(s): {m['realtime_factor']:.2f}x real time, "
+                  f"p50 {rows[cameras][-1]['p50_ms']:.1f} ms", file=sys.stderr, flush=True)
+    summary = {("mono" if c == 1 else "stereo"): {k: statistics.median(r[k] for r in rows[c])
+                                                 for k in rows[c][0]} for c in rows}
+    summary["p50_ratio"] = statistics.median(s["p50_ms"] / m["p50_ms"]
+                                             for m, s in zip(rows[1], rows[2]))
+    summary.update(backend=backend, runs=runs)
+    print(f"| {backend} | mono | {summary['mono']['realtime_factor']:.2f}x | "
+          f"{summary['mono']['p50_ms']:.1f} | {summary['mono']['p99_ms']:.1f} |")
+    print(f"| {backend} | stereo | {summary['stereo']['realtime_factor']:.2f}x | "
+          f"{summary['stereo']['p50_ms']:.1f} | {summary['stereo']['p99_ms']:.1f} |")
+    print(f"paired p50 ratio stereo / mono (median of {runs}): {summary['p50_ratio']:.2f}")
+    return summary
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--seeds", type=int, default=10)
@@ -82,9 +115,16 @@ def main() -> int:
     parser.add_argument("--no-bag", action="store_true", help="leave out the bundled bag")
     parser.add_argument("--euroc", action="append", default=[], metavar="SEQUENCE")
     parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--speed", type=int, metavar="N",
+                        help="only time the bundled stereo bag, N runs each (see above)")
     parser.add_argument("--json", help="write the figures here")
     args = parser.parse_args()
     backends = args.backend or ["fixed_lag", "isam2"]
+    if args.speed:
+        report = {b: speed(args.speed, b) for b in backends}
+        if args.json:
+            Path(args.json).write_text(json.dumps(report, indent=2, sort_keys=True))
+        return 0
     inputs = [("synthetic", str(100 + i)) for i in range(args.seeds)]
     inputs += [("euroc", name) for name in args.euroc]
     if not args.no_bag:
