@@ -138,6 +138,7 @@ vio_backend:
       fej_states: all
       edge_policy: landmark
       max_landmarks: 10000
+      max_smart_observations: 16
       ablation_depth: 20
       max_iterations: 1
       relative_error_tol: 0.0001

@@ -237,6 +237,10 @@ PARAMETERS: tuple[ParamSpec, ...] = (
        "explicit landmarks in the window; further tracks lose the observations of the "
        "keyframes leaving it. Each landmark joins the prior's dense block.", min=0,
        max=100000),
+    _p("fixed_lag.max_smart_observations", 16, "With edge_policy 'landmark': a smart "
+       "track holding more observations than this becomes an explicit landmark (its "
+       "factor's linearization grows steeply dearer past about 22 observations; a stereo "
+       "track holds two per keyframe).", min=2, max=100000),
     _p("fixed_lag.ablation_depth", 20, "With fixed_lag.fej false: how many of the latest "
        "marginalizations the relinearized prior is rebuilt from.", min=1, max=10000),
     _p("fixed_lag.max_iterations", 1, "Levenberg-Marquardt iterations per keyframe.", min=1,

@@ -264,19 +264,28 @@ class TrackFactors:
 
     def _to_promote(self, backend: Any, tracks: list[Track], leaving: set[int]) -> set[int]:
         """The ids of the smart tracks that become landmarks in this update: those about to
-        lose a keyframe to marginalization, with a point, the longest first, while the
+        lose a keyframe to marginalization, and those holding more than
+        ``fixed_lag.max_smart_observations``, with a point, the longest first, while the
         window holds fewer than ``fixed_lag.max_landmarks``. The others lose the
         observations of the leaving keyframes, so no smart factor is folded into the prior.
+        A long smart factor is dear: its linearization gets steeply dearer past about 22
+        observations (a dense Schur complement over all of them), and a stereo track
+        reaches that in half the keyframes; a landmark's projection factors cost each
+        observation alone.
 
         Tracks that ended are converted too: folding a smart factor puts every pose it
         touches into the prior's separator, and FEJ then holds those poses, some only a
         few keyframes old, at their first estimate in every factor; a landmark puts only
         its point there. Every landmark joins the prior's dense block, though: the bound
         keeps a keyframe's cost bounded on long tracks."""
-        if not leaving:
+        if getattr(backend, "leaving_keys", None) is None or (
+                self.cfg["fixed_lag.edge_policy"] != "landmark"):
             return set()
-        due = [t for t in tracks if t.in_graph and t.landmark is None
-               and t.point_W is not None and leaving & set(t.keyframes)]
+        longest = self.cfg["fixed_lag.max_smart_observations"]
+        due = [t for t in tracks if t.in_graph and t.landmark is None and t.point_W is not None
+               and (len(t) > longest or leaving & set(t.keyframes))]
+        if not due:
+            return set()
         held = sum(1 for key in backend.window_keys if gtsam.Symbol(key).chr() == ord("l"))
         room = max(self.cfg["fixed_lag.max_landmarks"] - held, 0)
         due.sort(key=len, reverse=True)
