@@ -17,7 +17,7 @@ from rosbags.typesys import Stores, get_typestore
 from vio_backend.core.camera import CameraModel
 from vio_backend.core.config import Config, load_config
 from vio_backend.io import messages as m
-from vio_backend.io.inputs import InputAdapter, camera_info_topic
+from vio_backend.io.inputs import NO_CAM1_WARN_AFTER, InputAdapter, camera_info_topic
 
 REPO = Path(__file__).resolve().parents[1]
 TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
@@ -294,3 +294,22 @@ def test_camera_info_topics_a_host_subscribes(cfg, topics):
     assert adapter.camera_info_topics() == topics
     assert [camera_info_topic(c) for _, c in topics] == [t for t, _ in topics]
     assert len(adapter.cameras) == cfg["cameras.count"]
+
+
+def test_a_stereo_configuration_without_cam1_rows_says_so_once(pair):
+    """A 5-channel stereo stream read with features.n_cams 1 has no cam1 rows: the
+    adapter warns once, naming the parameter, and the estimator runs on cam0."""
+    cam0 = pair.cams == 0
+    msg = cloud("named", pair.ids[cam0], pair.cams[cam0], pair.xy[cam0], pair.uv[cam0])
+    adapter, frames, warnings = recording_adapter(config(STEREO, "named"))
+    for _ in range(2 * NO_CAM1_WARN_AFTER):
+        adapter.on_features(msg)
+    assert len(frames) == 2 * NO_CAM1_WARN_AFTER
+    (warning,) = warnings
+    assert "cameras.count is 2" in warning and "features.n_cams 2" in warning
+    # with cam1 rows from the start nothing is said
+    adapter, _, warnings = recording_adapter(config(STEREO, "named"))
+    stereo = cloud("named", pair.ids, pair.cams, pair.xy, pair.uv)
+    for _ in range(2 * NO_CAM1_WARN_AFTER):
+        adapter.on_features(stereo)
+    assert warnings == []

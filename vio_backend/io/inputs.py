@@ -44,6 +44,7 @@ from .messages import (MessageError, ParsedFeatures, camera_from_info, features_
 # An IMU stamp this far behind the newest one is a jump back in time, not a late sample.
 TIME_JUMP_BACK_NS = 500_000_000
 WARN_EVERY_NS = 5_000_000_000  # at most one warning per kind per 5 s of data time
+NO_CAM1_WARN_AFTER = 40  # feature messages (2 s at 20 Hz) a stereo rig waits for cam1 rows
 CONFIGURED, FROM_CAMERA_INFO = "configured", "camera_info"  # where a camera's model came from
 
 
@@ -91,6 +92,7 @@ class InputAdapter:
     _last_imu_ns: int | None = None
     _last_warned: dict = field(default_factory=dict)
     _exception_kinds: set = field(default_factory=set)
+    _cam1_seen: bool = False
 
     def __post_init__(self) -> None:
         cfg = self.estimator.cfg
@@ -185,7 +187,22 @@ class InputAdapter:
                        f"{parsed.dropped} unusable features dropped (non-finite or bad id); "
                        f"{self.counters.dropped_features} so far")
         frame = self._camera_rows(parsed.frame)
+        self._check_stereo_input(frame)
         return self._guarded(self.estimator.add_features, frame, frame.t_ns)
+
+    def _check_stereo_input(self, frame: FeatureFrame) -> None:
+        """Warn once when a stereo configuration gets no cam1 rows at all: a monocular
+        front-end, or the unnamed 5-channel layout with ``features.n_cams`` 1, would
+        otherwise run as mono without a word."""
+        if self.camera_count < 2 or self._cam1_seen:
+            return
+        if np.any(frame.camera_ids == 1):
+            self._cam1_seen = True
+        elif self.counters.feature_messages == NO_CAM1_WARN_AFTER:
+            self.warn(f"cameras.count is 2 but none of the first {NO_CAM1_WARN_AFTER} "
+                      "feature messages has a cam1 row (camera_id 1): running on cam0 "
+                      "alone. A stereo front-end's 5-channel messages need "
+                      "features.n_cams 2.")
 
     def _camera_rows(self, frame: FeatureFrame) -> FeatureFrame:
         """The frame without the rows of cameras not in use (counted, warned about once)."""
