@@ -233,3 +233,22 @@ def test_jacobian_linearization_keeps_the_mono_smart_factor(mode):
     assert len(factor.keys()) == 4
     assert factor.error(_values(poses)) > 0.01
     assert factor.linearize(_values(poses)) is not None
+
+
+def test_two_tracks_of_one_id_get_landmarks_of_their_own():
+    """A track id can come back (a duplicate on one spot ends a track whose id the
+    front-end still reports) while the old track's landmark is in the window: the new
+    track's landmark must not take the old one's key."""
+    from vio_backend.core.track_factors import TrackFactors
+    from vio_backend.core.types import EstimatorStats
+
+    vision = TrackFactors(STEREO, EstimatorStats())
+    builder = vision.smart
+    values, stamps = gtsam.Values(), {}
+    keys = []
+    for _ in range(2):
+        track = _stereo_track(builder, _poses(2), POINT)
+        track.point_W = POINT
+        vision._to_landmark(track, gtsam.NonlinearFactorGraph(), values, stamps, 1.0)
+        keys.append(track.landmark)
+    assert keys[0] != keys[1] and values.size() == 2

@@ -72,6 +72,7 @@ class TrackFactors:
         # landmark before its oldest keyframe leaves (see ``_to_promote``)
         self.ended: list[Track] = []
         self.max_features = cfg["tracks.max_features"]  # lowered by a host that lags
+        self._landmarks = 0  # landmarks made, for their keys
         # the last image watched: its ids and pixels, and each row's motion into it [px]
         self._previous: tuple[np.ndarray, np.ndarray] = _NO_IMAGE
         self._moved: tuple[int | None, np.ndarray] = (None, np.zeros(0))
@@ -317,7 +318,10 @@ class TrackFactors:
         point still link to the old ones; a smart factor would be folded with its point
         and the track would have to start again. ``stamp_s`` says when the landmark
         leaves the window (see ``changes``)."""
-        key = gtsam.symbol("l", track.track_id)
+        # a key of its own: a track id can come back (``_distinct`` ends a track whose id
+        # the front-end still reports) while the old track's landmark is in the window
+        key = gtsam.symbol("l", self._landmarks)
+        self._landmarks += 1
         values.insert(key, gtsam.Point3(*track.point_W))
         stamps[key] = stamp_s
         track.landmark, track.slot, track.factor = key, None, None
