@@ -17,7 +17,7 @@ from vio_backend.eval.metrics import ate
 from vio_backend.replay import trajectory_of
 from vio_backend.sim import feed
 from vio_backend.sim.bag_maker import synthetic_recording
-from vio_backend.sim.features import TrackParams
+from vio_backend.sim.features import StereoParams, TrackParams
 
 pytestmark = pytest.mark.slow
 
@@ -121,11 +121,13 @@ def test_lag_in_keyframes_bounds_the_window():
 
 
 def _watched_run(cfg):
-    """A 30 s synthetic run, recording which (track, keyframe) observations went into the
-    prior (seen just before the estimator restarts folded tracks or forgets the folded
-    projection factors of landmark tracks) and which observations the live factors of
-    the window hold after each keyframe."""
-    recording = synthetic_recording(cfg, TrackParams(), seed=3, duration_s=30.0)
+    """A 30 s synthetic run (stereo tracks with two cameras), recording which (track,
+    (keyframe, camera)) observations went into the prior (seen just before the estimator
+    restarts folded tracks or forgets the folded projection factors of landmark tracks)
+    and which observations the live factors of the window hold after each keyframe."""
+    stereo = StereoParams() if cfg["cameras.count"] > 1 else None
+    recording = synthetic_recording(cfg, TrackParams(), seed=3, duration_s=30.0,
+                                    stereo=stereo)
     estimator = Estimator(cfg)
     seen_in_prior: set[tuple[int, tuple[int, int]]] = set()
     violations: list[tuple[int, tuple[int, int]]] = []
@@ -166,6 +168,16 @@ def test_no_observation_is_counted_twice_with_landmarks(fixed_lag_run):
     _, estimator, _, seen_in_prior, violations = fixed_lag_run
     assert estimator.stats.tracks_to_landmarks > 50
     assert len(seen_in_prior) > 500
+    assert violations == []
+
+
+def test_no_observation_is_counted_twice_with_stereo():
+    """The same with rig factors: each (keyframe, camera) observation goes into the prior
+    at most once, cam1's included."""
+    _, estimator, _, seen_in_prior, violations = _watched_run(
+        Config({"backend": "fixed_lag", "cameras.count": 2}))
+    assert estimator.stats.tracks_to_landmarks > 50
+    assert sum(1 for _, (_, cam) in seen_in_prior if cam == 1) > 500
     assert violations == []
 
 
