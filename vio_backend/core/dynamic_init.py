@@ -152,7 +152,7 @@ def initialize(frames: Sequence[FeatureFrame], imu: ImuBuffer, cfg: Config) -> D
     if len(frames) < 4:
         return refuse(f"only {len(frames)} frames in the window")
     K = cfg.K
-    cam0 = [_camera_rows(frame, 0) for frame in frames]
+    cam0 = [frame.camera(0) for frame in frames]
     structure = sfm.solve(cam0, K, cfg["camera.pixel_sigma"])
     figures = InitFigures(structure.parallax_px, structure.pair_inliers,
                           len(structure.observations), structure.reprojection_px)
@@ -164,9 +164,10 @@ def initialize(frames: Sequence[FeatureFrame], imu: ImuBuffer, cfg: Config) -> D
     cam1: dict[int, dict[int, np.ndarray]] = {}
     stereo = None
     if cfg["cameras.count"] > 1:
-        cam1 = sfm.pixel_tracks([_camera_rows(frame, 1) for frame in frames], K)
-        stereo = stereo_scale(structure, cam0, [_camera_rows(f, 1) for f in frames],
-                              cfg.camera_T_BC(0), cfg.camera_T_BC(1))
+        cam1_rows = [frame.camera(1) for frame in frames]
+        cam1 = sfm.pixel_tracks(cam1_rows, K)
+        stereo = stereo_scale(structure, cam0, cam1_rows, cfg.camera_T_BC(0),
+                              cfg.camera_T_BC(1))
     alignment = align(structure.R_lc, structure.p_lc, windows, params, cfg.T_BC, gravity,
                       None if stereo is None else stereo[:2])
     figures = InitFigures(structure.parallax_px, structure.pair_inliers,
@@ -193,11 +194,6 @@ def initialize(frames: Sequence[FeatureFrame], imu: ImuBuffer, cfg: Config) -> D
         return refuse(f"velocity not observable enough (sigma {velocity_sigma:.2f} m/s)")
     return DynamicInit(True, "initialized in motion", _timed(figures, start), states, joint,
                        bias_cov)
-
-
-def _camera_rows(frame: FeatureFrame, camera: int) -> FeatureFrame:
-    cams = np.asarray(frame.camera_ids)
-    return frame if not cams.any() and camera == 0 else frame.subset(cams == camera)
 
 
 def stereo_scale(structure: sfm.SfmResult, cam0: list[FeatureFrame],

@@ -220,17 +220,18 @@ class Estimator:
         return out
 
     def _process(self, frame: FeatureFrame) -> KeyframeOutput | None:
-        self.rest.add_frame(_cam0(frame))
+        cam0 = frame.camera(0)
+        self.rest.add_frame(cam0)
         self.vision.watch(frame)
         if self._last is None:
             return self._try_initialize(frame)
         if self.imu.spacing_at(frame.t_ns) > self.cfg["imu.max_gap_s"] * 1e9:
             self.stats.frames_in_imu_gaps += 1
             return None  # no IMU around this image: a keyframe after the gap spans it
-        decision = self.policy.decide(_cam0(frame))
+        decision = self.policy.decide(cam0)
         if not decision.is_keyframe:
             return None
-        if len(_cam0(frame)) < self.cfg["keyframe.min_features"] and not self._at_rest(
+        if len(cam0) < self.cfg["keyframe.min_features"] and not self._at_rest(
                 self._last.t_ns, frame.t_ns, decision):
             self.stats.frames_without_features += 1
             return None  # bridged by the IMU: the next keyframe's factor spans the gap
@@ -381,9 +382,9 @@ class Estimator:
         values.insert(B(k), state.bias)
         self._backend.update(factors, values, self._stamps(k, state.t_ns), [])
         if frame is not None:
-            self.policy.accept(_cam0(frame))
+            self.policy.accept(frame.camera(0))
             self.vision.observe(k, frame)
-        features = len(_cam0(frame)) if frame is not None else 0
+        features = len(frame.camera(0)) if frame is not None else 0
         return self._finish(k, state.t_ns, start, 0.0, features, reason)
 
     def _stamps(self, k: int, t_ns: int) -> dict[int, float]:
@@ -442,11 +443,12 @@ class Estimator:
         grown = changes.tracks()
         self.vision.restart_folded(self._backend, grown)
         self.imu.consume_until(frame.t_ns)
-        self.policy.accept(_cam0(frame))
+        cam0 = frame.camera(0)
+        self.policy.accept(cam0)
         self.vision.gate_solved(self._backend, [t for t in grown if t.in_graph])
         try:
             reason = f"bridged an IMU gap of {gap_s:.2f} s" if bridged else decision.reason
-            output = self._finish(k, frame.t_ns, start, solve_ms, len(_cam0(frame)), reason)
+            output = self._finish(k, frame.t_ns, start, solve_ms, len(cam0), reason)
         except SolverError as exc:  # the solve worked, its marginal covariance did not
             return self._recover(frame, str(exc), start)
         if self._diverged(output.estimate):
@@ -678,9 +680,3 @@ def _bounded(cov: np.ndarray, sigmas: tuple[np.ndarray, np.ndarray]) -> np.ndarr
     std = np.sqrt(np.clip(np.diag(cov), 0.0, None)) if np.all(np.isfinite(cov)) else high
     std = np.clip(RECOVERY_INFLATION * std, low, high)
     return np.diag(std**2)
-
-
-def _cam0(frame: FeatureFrame) -> FeatureFrame:
-    """cam0's rows of a frame (the frame itself with one camera)."""
-    cams = np.asarray(frame.camera_ids)
-    return frame.subset(cams == 0) if cams.any() else frame

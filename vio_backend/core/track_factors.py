@@ -104,8 +104,7 @@ class TrackFactors:
     def watch(self, frame: FeatureFrame) -> None:
         """Every image: remember where each track was in cam0, and how far it moved since
         the image before (what tells a tracker that jumped from one that followed)."""
-        if np.any(frame.camera_ids):
-            frame = frame.subset(np.asarray(frame.camera_ids) == 0)
+        frame = frame.camera(0)
         ids = np.asarray(frame.ids, dtype=np.int64)
         uv = self.smart.pixels(frame.xy)
         moved = np.full(len(ids), np.inf)

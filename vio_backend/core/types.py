@@ -84,6 +84,13 @@ class FeatureFrame:
             return self, 0
         return FeatureFrame(self.t_ns, ids[keep], xy[keep], cams[keep]), len(self) - len(keep)
 
+    def camera(self, camera: int) -> FeatureFrame:
+        """The rows of camera ``camera`` (the frame itself when they are all its)."""
+        cams = np.asarray(self.camera_ids)
+        if camera == 0 and not cams.any():
+            return self
+        return self.subset(cams == camera)
+
     def subset(self, keep: np.ndarray) -> FeatureFrame:
         """The rows where ``keep`` (a boolean mask) is true."""
         return FeatureFrame(self.t_ns, np.asarray(self.ids)[keep],
