@@ -26,13 +26,12 @@ from .eval.plots import plot_errors_with_bounds, plot_trajectory
 from .eval.report import build_metrics, format_summary, write_metrics
 from .io.bag import BagError, BagSummary, BagWriter, bag_summary, read_messages
 from .io.groundtruth import Trajectory, read_trajectory, write_tum
-from .io.inputs import InputAdapter, camera_info_topic
+from .io.inputs import InputAdapter
 from .io.messages import RosbagsTypes, odometry_msg, posestamped_to_pose
 
 TOPIC_IMU = "/imu0"
 TOPIC_FEATURES = "/cam0/features"
 TOPIC_GROUNDTRUTH = "/groundtruth"
-TOPIC_CAMERA_INFO = "/" + camera_info_topic(0)  # and /cam1/camera_info for cam1
 TOPIC_ODOMETRY = "/vio/odometry"
 REQUIRED = {TOPIC_IMU: "sensor_msgs/msg/Imu", TOPIC_FEATURES: "sensor_msgs/msg/PointCloud"}
 

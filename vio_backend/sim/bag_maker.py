@@ -50,15 +50,20 @@ TOPICS = {
     "/groundtruth": "geometry_msgs/msg/PoseStamped",
 }
 CAM1_INFO = "/cam1/camera_info"
-# The topics of a stereo bag: TOPICS with cam1's camera_info after cam0's.
-STEREO_TOPICS = {
-    "/imu0": "sensor_msgs/msg/Imu",
-    "/cam0/features": "sensor_msgs/msg/PointCloud",
-    "/cam0/camera_info": "sensor_msgs/msg/CameraInfo",
-    CAM1_INFO: "sensor_msgs/msg/CameraInfo",
-    "/tf_static": "tf2_msgs/msg/TFMessage",
-    "/groundtruth": "geometry_msgs/msg/PoseStamped",
-}
+
+
+def with_cam1_info(topics: Mapping[str, str]) -> dict[str, str]:
+    """``topics`` with cam1's camera_info right after cam0's (the order a bag declares
+    them in), when cam0's is there."""
+    out: dict[str, str] = {}
+    for name, msgtype in topics.items():
+        out[name] = msgtype
+        if name == "/cam0/camera_info":
+            out[CAM1_INFO] = msgtype
+    return out
+
+
+STEREO_TOPICS = with_cam1_info(TOPICS)  # the topics of a stereo bag
 
 
 @dataclass(frozen=True)

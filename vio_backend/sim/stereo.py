@@ -24,7 +24,7 @@ import numpy as np
 from ..core.camera import CameraModel
 from ..io import messages as msgs
 from ..io.groundtruth import Trajectory
-from .bag_maker import CAM1_INFO, StreamMessage, with_cam1_transform
+from .bag_maker import CAM1_INFO, StreamMessage, with_cam1_info, with_cam1_transform
 from .features import Cam1Matcher, StereoParams, SyntheticFrame, TrackParams
 
 TOPIC_FEATURES = "/cam0/features"
@@ -269,9 +269,8 @@ def add_cam1_to_stream(topics: dict[str, str], stream: list[StreamMessage], cfg:
                                                          item.msg.transforms[0].header.stamp)))
                if item.topic == "/tf_static" and _has_cam0(item.msg) else item
                for item in out]
-    if "/cam0/camera_info" in topics and CAM1_INFO not in topics:
-        topics = _insert_after(topics, "/cam0/camera_info", CAM1_INFO,
-                               "sensor_msgs/msg/CameraInfo")
+    if CAM1_INFO not in topics:
+        topics = with_cam1_info(topics)
     left_alone = sum(names is None and bool(stream[i].msg.points)
                      for i, names in zip(images, layouts))
     return topics, out, Cam1Summary(len(points), len(all_tracks), written, left_alone)
@@ -280,16 +279,6 @@ def add_cam1_to_stream(topics: dict[str, str], stream: list[StreamMessage], cfg:
 def _has_cam0(msg: Any) -> bool:
     return any(tf.parent == "imu0" and tf.child == "cam0"
                for tf in msgs.transforms_from_msg(msg))
-
-
-def _insert_after(topics: dict[str, str], after: str, name: str, msgtype: str
-                  ) -> dict[str, str]:
-    out: dict[str, str] = {}
-    for key, value in topics.items():
-        out[key] = value
-        if key == after:
-            out[name] = msgtype
-    return out
 
 
 def _with_camera_info(stream: list[StreamMessage], camera1: CameraModel,
