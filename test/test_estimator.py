@@ -189,3 +189,26 @@ def test_divergence_is_detected_counted_and_recovered_from_before_it(room_30s):
     # the restart bridges the 0.5 s look-back at constant velocity and drops the tracks:
     # a few centimetres more than the clean run's 2 cm, not metres
     assert ate(trajectory_of(outputs), recording.groundtruth).rmse_m < 0.2
+
+
+def test_isam2_forgets_ended_tracks_whose_factors_are_settled():
+    """iSAM2 keeps an ended track's factor for good, but the estimator looks at the track
+    only while the post-solve gate may still change it: what it walks per keyframe does
+    not grow with the length of the run (it did, by every track that ever ended)."""
+    cfg = Config({"backend": "isam2"})
+    recording = synthetic_recording(cfg, TrackParams(), seed=4, duration_s=20.0)
+    estimator = Estimator(cfg)
+    walked = []
+    changes = estimator.vision.changes
+
+    def counting(*args, **kwargs):
+        result = changes(*args, **kwargs)
+        walked.append(len(estimator.vision.ended))
+        return result
+
+    estimator.vision.changes = counting
+    outputs = feed.run(estimator, recording)
+    assert estimator.stats.solver_failures == 0
+    assert estimator._backend.num_factors() > 1000  # ended tracks' factors stay
+    assert len(walked) > 100 and max(walked) <= 20
+    assert ate(trajectory_of(outputs), recording.groundtruth).rmse_m < 0.05
