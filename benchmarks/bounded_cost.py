@@ -1,7 +1,8 @@
 """Does the fixed-lag window keep its cost bounded? Per-keyframe update time and memory
 minute by minute over a long synthetic run.
 
-    python benchmarks/bounded_cost.py [--minutes 10] [--backend fixed_lag] [--json out.json]
+    python benchmarks/bounded_cost.py [--minutes 10] [--backend fixed_lag] [-o KEY=VALUE ...]
+                                      [--json out.json]
 
 The baseline is the second minute of the same run (the first holds the static start and
 initialization); the figure of merit is the ratio of the last minute's median update
@@ -16,6 +17,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import yaml
 
 from vio_backend.core.config import Config
 from vio_backend.core.estimator import Estimator
@@ -35,9 +37,13 @@ def main() -> int:
     parser.add_argument("--minutes", type=int, default=10)
     parser.add_argument("--backend", default="fixed_lag")
     parser.add_argument("--seed", type=int, default=7)
+    parser.add_argument("-o", dest="overrides", action="append", default=[],
+                        metavar="KEY=VALUE", help="a parameter to override (repeatable)")
     parser.add_argument("--json", help="write the figures here")
     args = parser.parse_args()
-    cfg = Config({"backend": args.backend})
+    overrides = {key: yaml.safe_load(value) for key, _, value in
+                 (item.partition("=") for item in args.overrides)}
+    cfg = Config({"backend": args.backend, **overrides})
     recording = synthetic_recording(cfg, TrackParams(), seed=args.seed,
                                     duration_s=60.0 * args.minutes)
     estimator = Estimator(cfg)
