@@ -120,7 +120,7 @@ vio_backend:
       min_observations: 3
       min_parallax_deg: 1.0
       min_range_m: 0.3
-      max_observations: 60
+      max_observations: 30
       outlier_gate_sigma: 4.0
       landmark_distance_threshold_m: 40.0
       dynamic_outlier_rejection_px: 10.0

@@ -194,8 +194,9 @@ PARAMETERS: tuple[ParamSpec, ...] = (
        "graph [deg]: low-parallax factors linearize badly.", min=0.0, max=90.0),
     _p("tracks.min_range_m", 0.3, "A triangulated point closer than this to a camera is "
        "refused [m].", min=0.0),
-    _p("tracks.max_observations", 60, "A track keeps its observations of at most this many "
-       "keyframes (both cameras' with stereo); older ones are dropped.", min=2, max=1000),
+    _p("tracks.max_observations", 30, "A track keeps its observations of at most this many "
+       "keyframes (both cameras' with stereo); older ones are dropped. Bounds iSAM2's "
+       "smart factors, each rebuilt over all its poses at every keyframe.", min=2, max=1000),
     _p("tracks.outlier_gate_sigma", 4.0, "Observations whose whitened reprojection error exceeds "
        "this [sigma] are removed from their track.", min=0.5),
     _p("tracks.landmark_distance_threshold_m", 40.0, "Triangulations farther than this are "
