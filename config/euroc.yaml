@@ -122,6 +122,7 @@ vio_backend:
       min_range_m: 0.3
       max_observations: 30
       outlier_gate_sigma: 4.0
+      solved_gate_factor: 1.0
       landmark_distance_threshold_m: 40.0
       dynamic_outlier_rejection_px: 10.0
       linearization: HESSIAN

@@ -47,6 +47,11 @@ def test_relation_between_parameters_is_checked():
         Config({"keyframe.min_interval_s": 1.0, "keyframe.max_interval_s": 0.5})
 
 
+def test_a_post_solve_gate_tighter_than_the_join_gate_is_refused():
+    with pytest.raises(ConfigError, match=r"'tracks.solved_gate_factor': must be >= 1.0"):
+        Config({"tracks.solved_gate_factor": 0.9})
+
+
 def test_missing_node_block_is_reported(tmp_path):
     path = tmp_path / "other.yaml"
     path.write_text("other_node:\n  ros__parameters:\n    backend: isam2\n")

@@ -298,3 +298,29 @@ def test_close_pairs_are_those_of_the_brute_force_search():
         np.testing.assert_array_equal(_close_pairs(uv, 1.0), expected.reshape(-1, 2))
         found += len(expected)
     assert found > 1000
+
+
+@pytest.mark.parametrize("factor, kept", [(1.0, False), (1.5, True)])
+def test_the_post_solve_gate_is_looser_by_its_factor(factor, kept):
+    """An observation 5 σ off its track's point leaves after a solve at the join gate
+    (4 σ), and stays with ``tracks.solved_gate_factor`` 1.5 (6 σ): hysteresis."""
+    from vio_backend.core.track_factors import TrackFactors
+    from vio_backend.core.types import EstimatorStats
+
+    cfg = CFG.with_values({"tracks.solved_gate_factor": factor})
+    stats = EstimatorStats()
+    factors = TrackFactors(cfg, stats)
+    builder = factors.smart
+    poses = _poses(6)
+    offsets = [np.zeros(2)] * 6
+    offsets[3] = np.array([0.0, 1.0])
+    probe = builder.reprojection(_track(builder, poses, POINT, offsets), _values(poses))
+    # scale the offset so that the worst whitened error after triangulation is 5 σ
+    offsets[3] = offsets[3] * 5.0 / probe.whitened.max()
+    track = _track(builder, poses, POINT, offsets)
+    assert builder.reprojection(track, _values(poses)).whitened.max() == pytest.approx(5.0, 0.05)
+    track.in_graph, track.slot, track.dirty = True, 7, False
+    factors.tracks.tracks[track.track_id] = track
+    factors.gate_solved(_Solved(_values(poses)), [track])
+    assert (len(track) == 6) == kept
+    assert stats.outliers_rejected == (0 if kept else 1)

@@ -197,8 +197,15 @@ PARAMETERS: tuple[ParamSpec, ...] = (
     _p("tracks.max_observations", 30, "A track keeps its observations of at most this many "
        "keyframes (both cameras' with stereo); older ones are dropped. Bounds iSAM2's "
        "smart factors, each rebuilt over all its poses at every keyframe.", min=2, max=1000),
-    _p("tracks.outlier_gate_sigma", 4.0, "Observations whose whitened reprojection error exceeds "
-       "this [sigma] are removed from their track.", min=0.5),
+    _p("tracks.outlier_gate_sigma", 4.0, "A track joins the graph only with every observation's "
+       "whitened reprojection error within this [sigma] (the worst one beyond it is removed "
+       "and the track waits); a new observation of a triangulated track is refused before "
+       "the solve beyond twice this.", min=0.5),
+    _p("tracks.solved_gate_factor", 1.0, "After a solve, an observation in the graph is "
+       "removed from its track only beyond this many times tracks.outlier_gate_sigma. Above 1 "
+       "it is hysteresis: a solve's small change does not drop what the join check just "
+       "accepted (1.5 lowered the ATE on most inputs, but not after a 3 s camera blackout: "
+       "README).", min=1.0, max=100.0),
     _p("tracks.landmark_distance_threshold_m", 40.0, "Triangulations farther than this are "
        "treated as degenerate [m].", min=0.1),
     _p("tracks.dynamic_outlier_rejection_px", 10.0, "A track whose worst reprojection error after "

@@ -408,12 +408,15 @@ class TrackFactors:
         self.stats.outliers_rejected += len(refused)
 
     def gate_solved(self, backend: Any, tracks: list[Track]) -> None:
-        """After the solve: drop each track's worst observation beyond the gate.
+        """After the solve: drop each track's worst observation beyond the gate, times
+        ``tracks.solved_gate_factor``. Above 1 that is hysteresis: with one gate for both,
+        observations accepted near it are dropped by the next solve's small change (and
+        then the estimate moves again), one discrete decision feeding the next.
 
         The track is marked dirty, so the next update replaces its factor; a track left
         with fewer than two observations is removed from the graph.
         """
-        gate = self.cfg["tracks.outlier_gate_sigma"]
+        gate = self.cfg["tracks.outlier_gate_sigma"] * self.cfg["tracks.solved_gate_factor"]
         estimate = backend.estimate
         self._gate_landmarks([t for t in tracks if t.landmark is not None], estimate, gate)
         smart = [t for t in tracks if t.landmark is None]
