@@ -211,11 +211,11 @@ class TrackFactors:
         remove = list(self.remove_next)
         added: list[tuple[Track, tuple[int, int] | None]] = []
         grown: list[tuple[Track, list[int]]] = []
-        # iSAM2 keeps an ended track's factor for good; the track matters only while the
-        # post-solve gate may still change it (dirty). A window needs every one in it.
-        keep = (lambda t: t.in_graph and t.dirty) if in_window is None else (
-            lambda t: t.in_graph or t.landmark is not None)
-        self.ended = [t for t in self.ended if keep(t)]
+        if in_window is None:  # iSAM2 keeps an ended track's factor for good: the track
+            # matters only while the post-solve gate may still change it (dirty)
+            self.ended = [t for t in self.ended if t.in_graph and t.dirty]
+        else:  # a window needs every one with factors in it
+            self.ended = [t for t in self.ended if t.in_graph or t.landmark is not None]
         self.ended += [t for t in ended if t.in_graph]
         tracks = self.ended + list(self.tracks.tracks.values())
         # a track joins without the observations of keyframes leaving in this update: a
