@@ -384,8 +384,8 @@ def _links_across_blackout(seed: int, monkeypatch) -> list[int]:
         stamps[k] = t_ns
         held = {t.track_id for t in self.tracks.tracks.values() if t.landmark is not None}
         out = changes(self, backend, k, t_ns, *args, **kwargs)
-        links.extend(track.track_id for track, view in out.added
-                     if track.track_id in held and view == (k, 0) and t_ns >= end
+        links.extend(track.track_id for track, views in out.added
+                     if track.track_id in held and views == ((k, 0),) and t_ns >= end
                      and stamps.get(track.keyframes[-2], 0) < begin)
         return out
 

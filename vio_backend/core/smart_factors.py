@@ -28,6 +28,7 @@ import numpy as np
 from gtsam.symbol_shorthand import X
 
 from .config import Config
+from .rectified import Rectified, rectify
 from .tracks import Track
 from .triangulation import (STATUS_NAMES, VALID, Observations, Triangulated, leave_one_out,
                             triangulate, whitened_errors)
@@ -79,6 +80,11 @@ class SmartFactorBuilder:
         self.rig = gtsam.CameraSetPinholePoseCal3_S2()
         for body_P_cam in self.body_P_cams:
             self.rig.push_back(gtsam.PinholePoseCal3_S2(body_P_cam, self.K))
+        # both cameras of a landmark's keyframe in one stereo factor (None: not near enough
+        # to a rectified pair, or one camera)
+        self.rectified: Rectified | None = (
+            rectify(self.rig_T_BC[0], self.rig_T_BC[1], self.K_mat, self.sigma)
+            if len(self.rig_T_BC) == 2 else None)
         self.params = make_params(cfg)
         self.hessian = cfg["tracks.linearization"] == "HESSIAN"
         # the same thresholds for the gates' own triangulation (triangulation.py)
@@ -173,6 +179,26 @@ class SmartFactorBuilder:
         return gtsam.GenericProjectionFactorCal3_S2(
             track.uv[i], self.noise, X(track.keyframes[i]), landmark, self.K,
             self.body_P_cams[track.cams[i]])
+
+    def landmark_factors(self, track: Track, rows: list[int], landmark: int
+                         ) -> list[tuple[gtsam.NonlinearFactor, tuple[tuple[int, int], ...]]]:
+        """The explicit factors of observations ``rows`` of ``track`` on ``landmark``, each
+        with the (keyframe, camera) views it holds: one stereo factor for a keyframe's cam0
+        and cam1 observations when the rig is rectifiable (see ``rectified``), otherwise
+        one projection factor per observation."""
+        out: list[tuple[gtsam.NonlinearFactor, tuple[tuple[int, int], ...]]] = []
+        cam0_row = None  # the row before, if it was a cam0 observation (cam0's comes first)
+        for i in rows:
+            kf, cam = track.keyframes[i], track.cams[i]
+            if (self.rectified is not None and cam == 1 and cam0_row is not None
+                    and track.keyframes[cam0_row] == kf):
+                factor = self.rectified.factor(track.xy[cam0_row], track.xy[i], X(kf), landmark)
+                out[-1] = (factor, ((kf, 0), (kf, 1)))
+                cam0_row = None
+                continue
+            out.append((self.projection(track, i, landmark), ((kf, cam),)))
+            cam0_row = i if cam == 0 else None
+        return out
 
     def whitened_errors(self, point_W: np.ndarray, R_WC: np.ndarray, p_WC: np.ndarray,
                         uv: np.ndarray) -> np.ndarray:

@@ -37,16 +37,19 @@ DUPLICATE_PX = 1.0
 
 _NO_IMAGE = (np.zeros(0, dtype=np.int64), np.zeros((0, 2)))
 
+Views = tuple[tuple[int, int], ...]  # the (keyframe, camera) observations of one factor
+
 
 @dataclass
 class TrackChanges:
-    """The vision side of one update: factor slots to remove; (track, view) of every
-    factor appended to the update's graph (view None for a smart factor, else the
-    (keyframe, camera) of that observation's projection factor); and the tracks whose
-    factor in the graph was grown in place, with its new keys."""
+    """The vision side of one update: factor slots to remove; (track, views) of every
+    factor appended to the update's graph (views None for a smart factor, else the
+    (keyframe, camera) observations the landmark factor holds: one, or a stereo pair's
+    two); and the tracks whose factor in the graph was grown in place, with its new
+    keys."""
 
     remove: list[int]
-    added: list[tuple[Track, tuple[int, int] | None]]
+    added: list[tuple[Track, Views | None]]
     grown: list[tuple[Track, list[int]]]
 
     def affected(self) -> dict[int, list[int]]:
@@ -68,6 +71,9 @@ class TrackFactors:
         self.tracks = TrackManager(cfg["tracks.max_observations"])
         self.smart = SmartFactorBuilder(cfg)
         self.remove_next: list[int] = []  # factors the gates took out, removed next update
+        # observations of landmark tracks that lost their factor with a stereo partner the
+        # gate took out: each gets a projection factor of its own at the next update
+        self.readd_next: list[tuple[Track, tuple[int, int]]] = []
         # tracks that ended with factors still in the window: a smart one still becomes a
         # landmark before its oldest keyframe leaves (see ``_to_promote``)
         self.ended: list[Track] = []
@@ -81,6 +87,7 @@ class TrackFactors:
         """Forget every track (a new graph: their keyframes are gone)."""
         self.tracks.clear()
         self.remove_next = []
+        self.readd_next = []
         self.ended = []
         self._previous, self._moved = _NO_IMAGE, (None, np.zeros(0))
 
@@ -165,14 +172,14 @@ class TrackFactors:
         return ~np.isin(np.asarray(frame.ids), dropped)
 
     @staticmethod
-    def record_slots(added: list[tuple[Track, tuple[int, int] | None]],
-                     slots: list[int]) -> None:
+    def record_slots(added: list[tuple[Track, Views | None]], slots: list[int]) -> None:
         """Store the slots the backend gave the factors ``changes`` appended."""
-        for (track, view), slot in zip(added, slots):
-            if view is None:
+        for (track, views), slot in zip(added, slots):
+            if views is None:
                 track.slot = slot
             else:
-                track.obs_slots[view] = slot
+                for view in views:
+                    track.obs_slots[view] = slot
             track.in_graph, track.dirty = True, False
 
     def points_seen(self, frame: FeatureFrame) -> tuple[np.ndarray, np.ndarray]:
@@ -209,7 +216,7 @@ class TrackFactors:
         leaving = self._leaving_keyframes(backend, t_ns)
         in_place = getattr(backend, "grows_factors_in_place", False)
         remove = list(self.remove_next)
-        added: list[tuple[Track, tuple[int, int] | None]] = []
+        added: list[tuple[Track, Views | None]] = []
         grown: list[tuple[Track, list[int]]] = []
         if in_window is None:  # iSAM2 keeps an ended track's factor for good: the track
             # matters only while the post-solve gate may still change it (dirty)
@@ -236,10 +243,11 @@ class TrackFactors:
                 new = [i for i in range(len(track)) if track.keyframes[i] == k
                        and (k, track.cams[i]) not in track.obs_slots] if (
                     track.keyframes and track.keyframes[-1] == k) else []
-                for i in new:
-                    factors.add(self.smart.projection(track, i, track.landmark))
-                    added.append((track, (k, track.cams[i])))
                 if new:
+                    for factor, views in self.smart.landmark_factors(track, new,
+                                                                     track.landmark):
+                        factors.add(factor)
+                        added.append((track, views))
                     stamps[track.landmark] = t_ns * 1e-9
             elif track.in_graph:
                 if id(track) in promoted:
@@ -264,7 +272,24 @@ class TrackFactors:
                     self._rebuild(track, remove, factors, added)
             elif id(track) in joining:
                 self._add_smart(track, factors, added)
+        added += self._readd(factors, in_window)
         return TrackChanges(remove, added, grown)
+
+    def _readd(self, factors: gtsam.NonlinearFactorGraph,
+               in_window: set[int] | None) -> list[tuple[Track, Views | None]]:
+        """A projection factor for each observation whose stereo factor the post-solve gate
+        took out for its partner's sake (``readd_next``), while its landmark and keyframe
+        are still in the window."""
+        added: list[tuple[Track, Views | None]] = []
+        for track, view in self.readd_next:
+            views = track.views()
+            if (track.landmark is None or view in track.obs_slots or view not in views
+                    or in_window is None or view[0] not in in_window):
+                continue
+            factors.add(self.smart.projection(track, views.index(view), track.landmark))
+            added.append((track, (view,)))
+        self.readd_next = []
+        return added
 
     def _to_promote(self, backend: Any, tracks: list[Track], leaving: set[int]) -> set[int]:
         """The ids of the smart tracks that become landmarks in this update: those about to
@@ -296,7 +321,7 @@ class TrackFactors:
         return {id(t) for t in due[:room]}
 
     def _rebuild(self, track: Track, remove: list[int], factors: gtsam.NonlinearFactorGraph,
-                 added: list[tuple[Track, tuple[int, int] | None]]) -> None:
+                 added: list[tuple[Track, Views | None]]) -> None:
         """Replace a track's smart factor by one over its observations now (its slot goes
         in the same update); with fewer than two left it leaves the graph."""
         remove.append(track.slot)
@@ -306,7 +331,7 @@ class TrackFactors:
             track.in_graph, track.slot = False, None
 
     def _add_smart(self, track: Track, factors: gtsam.NonlinearFactorGraph,
-                   added: list[tuple[Track, tuple[int, int] | None]]) -> None:
+                   added: list[tuple[Track, Views | None]]) -> None:
         track.factor = self.smart.build(track)
         track.factor_len = len(track)
         factors.add(track.factor)
@@ -314,12 +339,14 @@ class TrackFactors:
 
     def _to_landmark(self, track: Track, factors: gtsam.NonlinearFactorGraph,
                      values: gtsam.Values, stamps: dict[int, float],
-                     stamp_s: float) -> list[tuple[Track, tuple[int, int] | None]]:
+                     stamp_s: float) -> list[tuple[Track, Views | None]]:
         """Replace a smart factor by an explicit landmark and one projection factor per
-        observation, before its oldest keyframe is marginalized. The marginalization then
-        keeps the landmark in the prior's separator, so later observations of the same
-        point still link to the old ones; a smart factor would be folded with its point
-        and the track would have to start again. ``stamp_s`` says when the landmark
+        observation (one stereo factor per keyframe for a pair, see
+        ``SmartFactorBuilder.landmark_factors``), before its oldest keyframe is
+        marginalized. The marginalization then keeps the landmark in the prior's
+        separator, so later observations of the same point still link to the old ones; a
+        smart factor would be folded with its point and the track would have to start
+        again. ``stamp_s`` says when the landmark
         leaves the window (see ``changes``)."""
         # a key of its own: a track id can come back (``_distinct`` ends a track whose id
         # the front-end still reports) while the old track's landmark is in the window
@@ -328,10 +355,12 @@ class TrackFactors:
         values.insert(key, gtsam.Point3(*track.point_W))
         stamps[key] = stamp_s
         track.landmark, track.slot, track.factor = key, None, None
-        for i in range(len(track)):
-            factors.add(self.smart.projection(track, i, key))
+        added: list[tuple[Track, Views | None]] = []
+        for factor, views in self.smart.landmark_factors(track, list(range(len(track))), key):
+            factors.add(factor)
+            added.append((track, views))
         self.stats.tracks_to_landmarks += 1
-        return [(track, view) for view in track.views()]
+        return added
 
     def _leaving_keyframes(self, backend: Any, t_ns: int) -> set[int]:
         """Keyframes the window marginalizes in this update (landmark edge policy only)."""
@@ -477,7 +506,9 @@ class TrackFactors:
                         gate: float) -> None:
         """The same gate for landmark tracks: each one's worst observation still in the
         window loses its projection factor at the next update. All observations are
-        checked in one batch (a dozen landmarks each keyframe)."""
+        checked in one batch (a dozen landmarks each keyframe). An observation that shared
+        a stereo factor with the one refused keeps its information: the factor goes, and
+        the next update gives it a projection factor of its own."""
         checked = []  # (track, indices of its observations still in the window)
         for track in tracks:
             if estimate.exists(track.landmark):
@@ -501,7 +532,12 @@ class TrackFactors:
             worst = int(np.argmax(mine))
             if mine[worst] > gate:
                 i = rows[worst]
-                self.remove_next.append(track.obs_slots.pop((track.keyframes[i], track.cams[i])))
+                slot = track.obs_slots.pop((track.keyframes[i], track.cams[i]))
+                self.remove_next.append(slot)
+                partners = [view for view, other in track.obs_slots.items() if other == slot]
+                for view in partners:
+                    del track.obs_slots[view]
+                    self.readd_next.append((track, view))
                 track.remove_observation(i)
                 self.stats.outliers_rejected += 1
 
