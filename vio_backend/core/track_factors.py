@@ -427,10 +427,10 @@ class TrackFactors:
         if not rows:
             return
         cams = np.asarray(frame.camera_ids)[rows]
-        if cams.any():
-            R_WC, p_WC = self.smart.camera_poses([pose] * len(rows), cams)
-        else:
-            R_WC, p_WC = (np.repeat(a, len(rows), 0) for a in self.smart.camera_poses([pose]))
+        # each camera of the rig at the pose, then one per row
+        R_WC, p_WC = (np.concatenate(a) for a in zip(
+            *(self.smart.camera_poses([pose], cam) for cam in range(self.smart.num_cameras))))
+        R_WC, p_WC = R_WC[cams], p_WC[cams]
         errors = self.smart.whitened_errors(np.array(points), R_WC, p_WC, uv[rows])
         refused = np.asarray(rows)[errors > gate]
         selected[refused] = False
@@ -513,33 +513,38 @@ class TrackFactors:
         for track in tracks:
             if estimate.exists(track.landmark):
                 track.point_W = np.asarray(estimate.atPoint3(track.landmark))
-                rows = [i for i, view in enumerate(track.views()) if view in track.obs_slots]
+                slots = track.obs_slots
+                rows = [i for i, view in enumerate(zip(track.keyframes, track.cams))
+                        if view in slots]
                 if rows:
                     checked.append((track, rows))
         if not checked:
             return
-        views = [(t.keyframes[i], t.cams[i]) for t, rows in checked for i in rows]
-        cameras = self.smart.cameras(estimate, [kf for kf, _ in views])
-        R_WC = np.array([cameras[view][0] for view in views])
-        p_WC = np.array([cameras[view][1] for view in views])
+        keyframes = [t.keyframes[i] for t, rows in checked for i in rows]
+        cams = np.array([t.cams[i] for t, rows in checked for i in rows])
+        kfs = sorted(set(keyframes))
+        at = {kf: j for j, kf in enumerate(kfs)}
+        poses = [estimate.atPose3(X(kf)) for kf in kfs]
+        # (camera, keyframe) -> that camera's rotation and position, one stack per camera
+        R_all, p_all = (np.stack(a) for a in zip(
+            *(self.smart.camera_poses(poses, cam) for cam in range(self.smart.num_cameras))))
+        index = np.array([at[kf] for kf in keyframes])
         points = np.repeat([t.point_W for t, _ in checked], [len(r) for _, r in checked], axis=0)
         uv = np.array([t.uv[i] for t, rows in checked for i in rows])
-        errors = self.smart.whitened_errors(points, R_WC, p_WC, uv)
-        start = 0
-        for track, rows in checked:
-            mine = errors[start:start + len(rows)]
-            start += len(rows)
-            worst = int(np.argmax(mine))
-            if mine[worst] > gate:
-                i = rows[worst]
-                slot = track.obs_slots.pop((track.keyframes[i], track.cams[i]))
-                self.remove_next.append(slot)
-                partners = [view for view, other in track.obs_slots.items() if other == slot]
-                for view in partners:
-                    del track.obs_slots[view]
-                    self.readd_next.append((track, view))
-                track.remove_observation(i)
-                self.stats.outliers_rejected += 1
+        errors = self.smart.whitened_errors(points, R_all[cams, index], p_all[cams, index], uv)
+        starts = np.cumsum([0] + [len(rows) for _, rows in checked[:-1]])
+        for n in np.flatnonzero(np.maximum.reduceat(errors, starts) > gate):
+            track, rows = checked[n]
+            i = rows[int(np.argmax(errors[starts[n]:starts[n] + len(rows)]))]
+            slot = track.obs_slots.pop((track.keyframes[i], track.cams[i]))
+            self.remove_next.append(slot)
+            partners = [view for view, other in track.obs_slots.items() if other == slot]
+            for view in partners:
+                del track.obs_slots[view]
+                self.readd_next.append((track, view))
+            track.remove_observation(i)
+            self.stats.outliers_rejected += 1
+
 
 def _close_pairs(uv: np.ndarray, radius: float) -> np.ndarray:
     """Row pairs (i < j, in row-major order) of the pixels ``uv`` at most ``radius``
