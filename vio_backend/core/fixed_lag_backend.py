@@ -48,13 +48,14 @@ import numpy as np
 
 from .config import Config
 from .isam2_backend import solver_errors
+from .keys import symbol_chr
 
 # Damping [information units]: a pose seen by a hundred tracks at 1 px has information
 # of order 1e7 per radian², so smaller values would repeat the Gauss-Newton step.
 LAMBDA_INITIAL = 1e2
 LAMBDA_FACTOR = 10.0
 LAMBDA_MAX = 1e7
-STATE_CHARS = (ord("x"), ord("v"), ord("b"))
+STATE_CHARS = ("x", "v", "b")
 
 
 @dataclass
@@ -135,7 +136,7 @@ class FixedLagBackend:
             if timestamps:
                 newest = max(timestamps.values())
                 self._newest = [key for key, t in timestamps.items()
-                                if t == newest and gtsam.Symbol(key).chr() in STATE_CHARS]
+                                if t == newest and symbol_chr(key) in STATE_CHARS]
             if not self.fej:
                 self._relinearize_prior()
             start = gtsam.Values(self._estimate)  # the evaluation point before the new values
@@ -184,7 +185,7 @@ class FixedLagBackend:
     @property
     def num_states(self) -> int:
         """Keyframe poses in the window."""
-        return sum(1 for key in self._timestamps if gtsam.Symbol(key).chr() == ord("x"))
+        return sum(1 for key in self._timestamps if symbol_chr(key) == "x")
 
     @property
     def window_keys(self) -> list[int]:
@@ -322,8 +323,8 @@ class FixedLagBackend:
             self._delta.pop(key, None)
         if self.fej:
             # biases are not among the unobservable directions: they always relinearize
-            frozen = (ord("l"), ord("x"), ord("v")) if self.fej_all else (ord("l"),)
-            self._fixed.update(k for k in separator if gtsam.Symbol(k).chr() in frozen)
+            frozen = ("l", "x", "v") if self.fej_all else ("l",)
+            self._fixed.update(k for k in separator if symbol_chr(k) in frozen)
         point = _subset(self._theta, separator)
         outputs = [gtsam.LinearContainerFactor(g, point) for g in gaussians]
         for factor in outputs:

@@ -17,6 +17,7 @@ import gtsam
 import numpy as np
 
 from .config import Config
+from .keys import symbol_chr
 
 
 class SolverError(RuntimeError):
@@ -91,7 +92,7 @@ class Isam2Backend:
             result = self.isam.update(factors, values, update_params)
             new_keys = list(values.keys())
             self._recent.append(new_keys)
-            self.num_states += sum(1 for key in new_keys if gtsam.Symbol(key).chr() == ord("x"))
+            self.num_states += sum(1 for key in new_keys if symbol_chr(key) == "x")
             self._estimate = self._recent_estimate()
         return list(result.getNewFactorsIndices())
 

@@ -18,6 +18,7 @@ import numpy as np
 from gtsam.symbol_shorthand import X
 
 from .config import Config
+from .keys import symbol_chr, symbol_index
 from .smart_factors import Cameras, SmartFactorBuilder
 from .tracks import Track, TrackManager
 from .triangulation import BEHIND_CAMERA, OUTLIER, VALID
@@ -315,7 +316,7 @@ class TrackFactors:
                and (len(t) > longest or leaving & set(t.keyframes))]
         if not due:
             return set()
-        held = sum(1 for key in backend.window_keys if gtsam.Symbol(key).chr() == ord("l"))
+        held = sum(1 for key in backend.window_keys if symbol_chr(key) == "l")
         room = max(self.cfg["fixed_lag.max_landmarks"] - held, 0)
         due.sort(key=len, reverse=True)
         return {id(t) for t in due[:room]}
@@ -367,8 +368,8 @@ class TrackFactors:
         leaving_keys = getattr(backend, "leaving_keys", None)
         if leaving_keys is None or self.cfg["fixed_lag.edge_policy"] != "landmark":
             return set()
-        return {gtsam.Symbol(key).index() for key in leaving_keys(t_ns * 1e-9)
-                if gtsam.Symbol(key).chr() == ord("x")}
+        return {symbol_index(key) for key in leaving_keys(t_ns * 1e-9)
+                if symbol_chr(key) == "x"}
 
     def restart_folded(self, backend: Any, touched: list[Track]) -> None:
         """Tracks whose factor a fixed-lag window folded into its prior start afresh
@@ -575,6 +576,6 @@ def _window_keyframes(backend: Any, k: int) -> set[int] | None:
     keys = getattr(backend, "window_keys", None)
     if keys is None:
         return None
-    window = {gtsam.Symbol(key).index() for key in keys if gtsam.Symbol(key).chr() == ord("x")}
+    window = {symbol_index(key) for key in keys if symbol_chr(key) == "x"}
     window.add(k)
     return window
