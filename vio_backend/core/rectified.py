@@ -14,7 +14,7 @@ which is why only rigs within ``RECTIFIED_MAX_DEG`` of rectified get the stereo 
 In a rectified pair both cameras see the point at the same v, so vL − vR is noise only:
 its Jacobian with respect to every state is zero. Keeping their mean, with σ/√2, loses
 nothing the estimate could use; the error differs from the pair of projection factors by
-a constant (``test_stereo_factors``).
+a constant (``test_rectified``).
 """
 from __future__ import annotations
 

@@ -29,7 +29,7 @@ from gtsam.symbol_shorthand import X
 
 from .config import Config
 from .rectified import Rectified, rectify
-from .tracks import Track
+from .tracks import Track, Views
 from .triangulation import (STATUS_NAMES, VALID, Observations, Triangulated, leave_one_out,
                             triangulate, whitened_errors)
 
@@ -180,13 +180,13 @@ class SmartFactorBuilder:
             track.uv[i], self.noise, X(track.keyframes[i]), landmark, self.K,
             self.body_P_cams[track.cams[i]])
 
-    def landmark_factors(self, track: Track, rows: list[int], landmark: int
-                         ) -> list[tuple[gtsam.NonlinearFactor, tuple[tuple[int, int], ...]]]:
+    def landmark_factors(self, track: Track, rows: list[int],
+                         landmark: int) -> list[tuple[gtsam.NonlinearFactor, Views]]:
         """The explicit factors of observations ``rows`` of ``track`` on ``landmark``, each
         with the (keyframe, camera) views it holds: one stereo factor for a keyframe's cam0
         and cam1 observations when the rig is rectifiable (see ``rectified``), otherwise
         one projection factor per observation."""
-        out: list[tuple[gtsam.NonlinearFactor, tuple[tuple[int, int], ...]]] = []
+        out: list[tuple[gtsam.NonlinearFactor, Views]] = []
         cam0_row = None  # the row before, if it was a cam0 observation (cam0's comes first)
         for i in rows:
             kf, cam = track.keyframes[i], track.cams[i]

@@ -20,7 +20,7 @@ from gtsam.symbol_shorthand import X
 from .config import Config
 from .keys import symbol_chr, symbol_index
 from .smart_factors import Cameras, SmartFactorBuilder
-from .tracks import Track, TrackManager
+from .tracks import Track, TrackManager, Views
 from .triangulation import BEHIND_CAMERA, OUTLIER, VALID
 from .types import EstimatorStats, FeatureFrame
 
@@ -37,8 +37,6 @@ PREDICTION_GATE_FACTOR = 2.0
 DUPLICATE_PX = 1.0
 
 _NO_IMAGE = (np.zeros(0, dtype=np.int64), np.zeros((0, 2)))
-
-Views = tuple[tuple[int, int], ...]  # the (keyframe, camera) observations of one factor
 
 
 @dataclass

@@ -15,6 +15,8 @@ import numpy as np
 
 from .types import FeatureFrame
 
+Views = tuple[tuple[int, int], ...]  # the (keyframe, camera) observations of one factor
+
 
 @dataclass
 class Track:
