@@ -32,7 +32,7 @@ from vio_backend.replay import trajectory_of
 from vio_backend.sim import feed
 from vio_backend.sim.bag_maker import euroc_recording, synthetic_recording
 from vio_backend.sim.features import StereoParams, TrackParams
-from vio_backend.sim.trajectory import NS_PER_S, flight
+from vio_backend.sim.trajectory import NS_PER_S, SyntheticTrajectory, flight
 
 REST_S = 3.0
 EUROC = Path(__file__).resolve().parents[2] / "shared" / "data" / "euroc"
@@ -46,6 +46,14 @@ def handover(output, recording) -> tuple[float, float]:
     dv = float(np.linalg.norm(est.R_WB.T @ est.v_W - R_true.T @ gt.velocities[j]))
     up = np.array([0.0, 0.0, 1.0])
     return dv, float(np.degrees(np.arccos(np.clip((est.R_WB.T @ up) @ (R_true.T @ up), -1, 1))))
+
+
+def motion_time(spec, recording, outputs) -> np.ndarray:
+    """The path time τ [ns from the recording's start] of each keyframe of a run on a
+    time-warped flight."""
+    t_s = np.array([(o.estimate.t_ns - recording.imu_t_ns[0]) / NS_PER_S for o in outputs])
+    tau, _, _ = SyntheticTrajectory(spec).warp(t_s)
+    return np.round(tau * NS_PER_S).astype(np.int64)
 
 
 def cell(cfg: Config, speed: float, tracks: int, seed: int, duration: float) -> dict:
@@ -68,12 +76,23 @@ def cell(cfg: Config, speed: float, tracks: int, seed: int, duration: float) -> 
             "scale_sigma": info.scale_sigma, "velocity_error": dv, "gravity_error_deg": tilt,
             "stereo_pairs": info.stereo_pairs,
             "ate_m": ate(trajectory_of(outputs), moving.groundtruth).rmse_m}
-    rested = synthetic_recording(cfg, params, seed, duration + REST_S,
-                                 replace(flight(speed, moving_start=True), rest=(0.0, REST_S)),
+    # The rest start is the same path with a rest warped in before it: its motion time τ(t)
+    # lags its clock. It is flown long enough to cover the whole moving flight, and both
+    # runs are scored over the same stretch of the path (the moving run's span), each
+    # aligned on its own: ATE over different stretches does not compare, since drift
+    # grows along the run.
+    rest_spec = replace(flight(speed, moving_start=True), rest=(0.0, REST_S))
+    rested = synthetic_recording(cfg, params, seed,
+                                 duration + REST_S + rest_spec.rest_transition_s, rest_spec,
                                  stereo=stereo)
     rest_outputs = feed.run(Estimator(cfg), rested)
+    span = [outputs[0].estimate.t_ns - moving.imu_t_ns[0],
+            outputs[-1].estimate.t_ns - moving.imu_t_ns[0]]
+    same = [o for o, tau in zip(rest_outputs, motion_time(rest_spec, rested, rest_outputs))
+            if span[0] <= tau <= span[1]]
+    row["rest_start_ate_m"] = ate(trajectory_of(same), rested.groundtruth).rmse_m
     after_rest = rested.imu_t_ns[0] + int(REST_S * NS_PER_S)
-    row["rest_start_ate_m"] = ate(trajectory_of(
+    row["rest_start_whole_ate_m"] = ate(trajectory_of(
         [o for o in rest_outputs if o.estimate.t_ns >= after_rest]), rested.groundtruth).rmse_m
     row["ate_ratio"] = row["ate_m"] / row["rest_start_ate_m"]
     return row

@@ -2,6 +2,8 @@
 static start, the mid rest, the mount (body x up) and the room-scale envelope."""
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -44,6 +46,21 @@ def test_rest_in_the_middle_is_exactly_still() -> None:
     assert np.ptp(rest.p_W, axis=0).max() == 0.0
     after = trajectory.at_seconds(np.array([30.0]))
     assert np.linalg.norm(after.v_W) > 0.05
+
+
+def test_warp_replays_the_unwarped_path_later() -> None:
+    """A rest warped in delays the path by its length plus one transition and leaves it
+    unchanged: the warped flight at t is the plain flight at τ(t) (what the start-in-motion
+    benchmark relies on to score both runs over one stretch of the path)."""
+    plain = MotionSpec(static_s=-4.0)
+    warped = SyntheticTrajectory(replace(plain, rest=(0.0, 3.0)))
+    t = np.linspace(0.0, 30.0, 601)
+    tau, dtau, _ = warped.warp(t)
+    assert np.all(np.diff(tau) > -1e-12) and np.all((dtau > -1e-12) & (dtau <= 1.0))
+    after = t >= 3.0 + plain.rest_transition_s
+    np.testing.assert_allclose(tau[after], t[after] - 3.0 - plain.rest_transition_s, atol=1e-9)
+    np.testing.assert_allclose(warped.at_seconds(t).p_W,
+                               SyntheticTrajectory(plain).at_seconds(tau).p_W, atol=1e-9)
 
 
 def test_room_scale_motion() -> None:

@@ -172,7 +172,7 @@ class SyntheticTrajectory:
     def at_seconds(self, t_s: np.ndarray) -> KinematicState:
         """The exact state at times in seconds since the start (``t_ns`` is then derived)."""
         t = np.asarray(t_s, dtype=float).ravel()
-        tau, dtau, ddtau = self._warp(t)
+        tau, dtau, ddtau = self.warp(t)
         spec = self.spec
         e, de, dde = _smoothstep((tau - spec.static_s) / spec.ramp_s)
         de, dde = de / spec.ramp_s, dde / spec.ramp_s**2
@@ -207,7 +207,7 @@ class SyntheticTrajectory:
         t_ns = self.t0_ns + np.round(t * NS_PER_S).astype(np.int64)
         return KinematicState(t_ns, p, v, a, E @ R_MOUNT, omega_E @ R_MOUNT)
 
-    def _warp(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def warp(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """τ(t), τ'(t), τ''(t); the identity without a rest."""
         if self.spec.rest is None:
             return t, np.ones_like(t), np.zeros_like(t)
