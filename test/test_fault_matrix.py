@@ -624,7 +624,7 @@ def test_imu_gap_is_bridged_and_says_so(matrix: Matrix, case: Case):
 @pytest.mark.parametrize("case", cases("blackout", ("camera-blackout",)))
 def test_blackout_propagates_and_resumes_without_reset(matrix: Matrix, case: Case):
     """During the blackout the IMU-rate covariance grows; afterwards tracking resumes on
-    the same graph: no reset, no restart."""
+    the same graph: no reset, no restart; a blackout of a second or more is counted."""
     run, _ = matrix.case(case)
     begin, end = run.truth["faults"][0]["interval_s"]
     sigmas = [s for t, s in run.probe if begin <= t <= end]
@@ -632,6 +632,8 @@ def test_blackout_propagates_and_resumes_without_reset(matrix: Matrix, case: Cas
     assert np.all(np.diff(sigmas) >= 0.0) and sigmas[-1] > sigmas[0]
     estimator = run.metrics["final_state"]["estimator"]
     assert estimator["resets"] == 0 and estimator["imu_gaps"] == 0
+    # over a second without images: the keyframe after it is solved to convergence
+    assert estimator["camera_gaps"] == int(end - begin >= 1.0)
     after = [(t, o) for t, o in stream_times(run) if t >= end]
     assert after and after[0][1].state == TRACKING and after[0][1].tracks_in_graph > 0
     assert not [o.reason for _, o in after if o.reason.startswith("recovering")]

@@ -44,6 +44,13 @@ from .types import (EstimatorStats, FeatureFrame, ImuSample, InitInfo, NavEstima
 # Extra solver iterations for a keyframe that bridges an IMU gap: its prediction can be
 # far off (metres after 1 s), and one Gauss-Newton step leaves the next few keyframes off.
 BRIDGE_ITERATIONS = 4
+# A keyframe this long after the one before it (images missing: a camera blackout, a
+# stalled front-end) is predicted by the IMU alone, centimetres off after a second of
+# flight: it is solved to convergence before the post-solve gate, as an IMU gap's is.
+# (Its observations are still gated on the prediction: without that gate the first
+# solve took what a drifted pose made of the surviving tracks, and on one of the twelve
+# blackouts measured the scale ran away.)
+BLIND_INTERVAL_NS = 1_000_000_000
 # After a recovery the state reads RECOVERING for this many keyframes.
 RECOVERY_KEYFRAMES = 5
 # Without any smart factor in the graph for this long, the estimate is IMU-only: LOST.
@@ -428,11 +435,13 @@ class Estimator:
         changes = self.vision.changes(self._backend, k, frame.t_ns, ended, pose_k,
                                       factors, values, stamps)
 
+        blind = not bridged and frame.t_ns - last.t_ns > BLIND_INTERVAL_NS
+        self.stats.camera_gaps += int(blind)
         solve_start = time.perf_counter()
         try:
             slots = self._backend.update(factors, values, stamps, changes.remove,
                                          changes.affected())
-            if bridged:  # the prediction across a gap is far off: converge before gating
+            if bridged or blind:  # the prediction is far off: converge before gating
                 self._backend.refine(BRIDGE_ITERATIONS)
         except SolverError as exc:
             return self._recover(frame, str(exc), start)

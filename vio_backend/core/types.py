@@ -148,6 +148,7 @@ class EstimatorStats:
     divergences: int = 0
     imu_gaps: int = 0  # bridged or restarted
     imu_gap_restarts: int = 0
+    camera_gaps: int = 0  # keyframes over a second after the one before (images missing)
     relocalized: int = 0  # keyframes across a gap started from a PnP fit
     resets: int = 0
     outliers_rejected: int = 0
