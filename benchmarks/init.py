@@ -1,6 +1,6 @@
 """Starts in motion on synthetic flights: time to init, handover errors and run ATE
-against the same flight started from a 3 s rest (its moving part, so the rest's own
-near-zero error does not flatter it).
+against the same flight started from a 3 s rest, both scored over the same stretch of
+the path (the moving run's span; the rest's own near-zero error does not flatter it).
 
     python benchmarks/init.py [--out init.json] [--seeds 1 2] [--duration 20]
     python benchmarks/init.py --cuts MH_01_easy:40 V1_01_easy:15 [--backend isam2]
@@ -8,7 +8,8 @@ near-zero error does not flatter it).
 
 Each cell is one flight (speed scale, tracks per frame, seed) started in full motion; the
 rest start is the same path with a 3 s rest time-warped in before it. Prints a table and
-writes it as JSON.
+writes it as JSON (``rest_start_whole_ate_m``: the rest run over all its motion, the
+scoring before both runs were held to one stretch).
 
 ``--cuts SEQ:S`` instead cuts real-IMU EuRoC sequences (shared/data, synthesized tracks)
 S seconds in, as a bag recorded from the middle of a flight would be: how the cut run
@@ -30,9 +31,9 @@ from vio_backend.core.estimator import Estimator
 from vio_backend.eval.metrics import ate
 from vio_backend.replay import trajectory_of
 from vio_backend.sim import feed
-from vio_backend.sim.bag_maker import euroc_recording, synthetic_recording
+from vio_backend.sim.bag_maker import Recording, euroc_recording, synthetic_recording
 from vio_backend.sim.features import StereoParams, TrackParams
-from vio_backend.sim.trajectory import NS_PER_S, SyntheticTrajectory, flight
+from vio_backend.sim.trajectory import NS_PER_S, MotionSpec, SyntheticTrajectory, flight
 
 REST_S = 3.0
 EUROC = Path(__file__).resolve().parents[2] / "shared" / "data" / "euroc"
@@ -48,7 +49,7 @@ def handover(output, recording) -> tuple[float, float]:
     return dv, float(np.degrees(np.arccos(np.clip((est.R_WB.T @ up) @ (R_true.T @ up), -1, 1))))
 
 
-def motion_time(spec, recording, outputs) -> np.ndarray:
+def motion_time(spec: MotionSpec, recording: Recording, outputs: list) -> np.ndarray:
     """The path time τ [ns from the recording's start] of each keyframe of a run on a
     time-warped flight."""
     t_s = np.array([(o.estimate.t_ns - recording.imu_t_ns[0]) / NS_PER_S for o in outputs])

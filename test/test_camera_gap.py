@@ -10,7 +10,7 @@ from vio_backend.core.config import Config
 from vio_backend.core.estimator import Estimator
 from vio_backend.core.fixed_lag_backend import FixedLagBackend
 from vio_backend.core.isam2_backend import Isam2Backend
-from vio_backend.core.types import FeatureFrame, ImuSample, TrackingState
+from vio_backend.core.types import ImuSample, TrackingState
 from vio_backend.sim import feed
 from vio_backend.sim.bag_maker import synthetic_recording
 from vio_backend.sim.features import TrackParams

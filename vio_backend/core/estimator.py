@@ -41,8 +41,9 @@ from .track_factors import TrackFactors
 from .types import (EstimatorStats, FeatureFrame, ImuSample, InitInfo, NavEstimate,
                     TrackingState)
 
-# Extra solver iterations for a keyframe that bridges an IMU gap: its prediction can be
-# far off (metres after 1 s), and one Gauss-Newton step leaves the next few keyframes off.
+# Extra solver iterations for a keyframe whose prediction can be far off: across an IMU
+# gap (metres after 1 s) or a camera gap (below). One Gauss-Newton step from it leaves
+# the next few keyframes off.
 BRIDGE_ITERATIONS = 4
 # A keyframe this long after the one before it (images missing: a camera blackout, a
 # stalled front-end) is predicted by the IMU alone, centimetres off after a second of

@@ -343,8 +343,8 @@ class NodeLogic:
             # the estimator's answer to IMU gaps: bridged (tracks kept) or restarted
             ("imu_gaps_bridged", stats.imu_gaps - stats.imu_gap_restarts),
             ("imu_gap_restarts", stats.imu_gap_restarts),
-            # keyframes after more than a second without images, solved without the
-            # prediction gate
+            # keyframes after more than a second without images (predicted by the IMU
+            # alone), solved to convergence
             ("camera_gaps", stats.camera_gaps),
             ("imu_messages", inputs.imu_messages),
             ("feature_messages", inputs.feature_messages),
