@@ -119,6 +119,8 @@ vio_backend:
       max_features: 100
       min_observations: 3
       min_parallax_deg: 1.0
+      starved_below: 3
+      starved_min_parallax_deg: 0.25
       min_range_m: 0.3
       max_observations: 30
       outlier_gate_sigma: 4.0

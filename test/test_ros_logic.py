@@ -161,6 +161,7 @@ def test_diagnostics_content(run):
     assert values["imu_gap_restarts"] == str(est.stats.imu_gap_restarts)
     assert int(values["outliers_rejected"]) == est.stats.outliers_rejected > 0
     assert int(values["tracks_cut"]) == est.stats.tracks_cut
+    assert int(values["tracks_low_parallax"]) == est.stats.tracks_low_parallax
     assert int(values["features_duplicate"]) == est.stats.features_duplicate
     for key in ("solver_failures", "imu_refused", "features_dropped",
                 "middleware_messages_lost", "imu_out_of_order_dropped"):

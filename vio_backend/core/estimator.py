@@ -426,15 +426,20 @@ class Estimator:
         values.insert(X(k), pose_k)
         values.insert(V(k), velocity_k)
         values.insert(B(k), last.bias)
-        if self._at_rest(last.t_ns, frame.t_ns, decision):
+        at_rest = self._at_rest(last.t_ns, frame.t_ns, decision)
+        if at_rest:
             self._add_zero_motion(factors, k)
 
         first_smart = factors.size()
         # across a gap the prediction is too uncertain to gate new observations with
         ended = self.vision.observe(k, frame, pose=None if bridged else pose_k)
         stamps = self._stamps(k, frame.t_ns)
+        # a starved window may take tracks of lower parallax (see TrackFactors), though not
+        # at rest, where parallax is noise, nor before vision first held the state: the
+        # first tracks after a start at rest set the structure the later ones build on
+        lower_parallax = not at_rest and self._last_vision_ns is not None
         changes = self.vision.changes(self._backend, k, frame.t_ns, ended, pose_k,
-                                      factors, values, stamps)
+                                      factors, values, stamps, lower_parallax)
 
         blind = not bridged and frame.t_ns - last.t_ns > BLIND_INTERVAL_NS
         self.stats.camera_gaps += int(blind)

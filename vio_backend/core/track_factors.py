@@ -196,7 +196,8 @@ class TrackFactors:
 
     def changes(self, backend: Any, k: int, t_ns: int, ended: list[Track],
                 predicted: gtsam.Pose3, factors: gtsam.NonlinearFactorGraph,
-                values: gtsam.Values, stamps: dict[int, float]) -> TrackChanges:
+                values: gtsam.Values, stamps: dict[int, float],
+                lower_parallax: bool = False) -> TrackChanges:
         """What the next update changes on the vision side (see ``TrackChanges``).
 
         A smart track in the graph whose factor only lacks new observations gets them added
@@ -205,7 +206,8 @@ class TrackFactors:
         told the factor's new keys. Otherwise, and for a track that lost an observation (an
         outlier, or the oldest beyond ``tracks.max_observations``), the factor is rebuilt
         and the old one goes by slot in the same update. Other tracks join once
-        ``_ready_to_join``. In a fixed-lag window with the 'landmark' edge policy, a smart
+        ``_ready_to_join`` (with a lower parallax when a fixed-lag window starves and
+        ``lower_parallax`` allows it, see there). In a fixed-lag window with the 'landmark' edge policy, a smart
         track about to lose its oldest keyframe to marginalization becomes an explicit
         landmark first (see ``_to_landmark``); a landmark track then gets one projection
         factor per new observation. A track that ended keeps its factors, and is still
@@ -235,7 +237,11 @@ class TrackFactors:
                 if not track.ended and (len(track) >= self.cfg["tracks.min_observations"]
                                         or track.is_stereo()):
                     candidates.append(track)
-        joining = self._ready_to_join(backend, candidates, k, predicted)
+        starving = None
+        if in_window is not None and lower_parallax:
+            starving = sum(1 for t in self.tracks.tracks.values()
+                           if t.in_graph or t.landmark is not None)
+        joining = self._ready_to_join(backend, candidates, k, predicted, starving)
         promoted = self._to_promote(backend, tracks, leaving)
         for track in tracks:
             if track.landmark is not None:
@@ -389,10 +395,18 @@ class TrackFactors:
                 self.stats.tracks_restarted += 1
 
     def _ready_to_join(self, backend: Any, candidates: list[Track], k: int,
-                       predicted: gtsam.Pose3) -> set[int]:
+                       predicted: gtsam.Pose3, live: int | None = None) -> set[int]:
         """The ids of the candidates (tracks with enough observations) that join: a valid
         triangulation with every observation inside the gate (else the worst one is
-        dropped and the track waits), and enough parallax."""
+        dropped and the track waits), and enough parallax.
+
+        ``live``: the live tracks already in a fixed-lag window (None: no lower parallax).
+        A window holds only its last seconds of a track, so in a hover, whose tracks end
+        before they span a degree, none joins and the state drifts on the IMU alone for
+        seconds (up to 4 m ATE in 30 s). Below ``tracks.starved_below`` live tracks, the
+        candidates with the most parallax down to ``tracks.starved_min_parallax_deg``
+        join, as many as the shortfall. iSAM2 keeps every keyframe of a track, so its
+        tracks reach the full parallax."""
         if not candidates:
             return set()
         estimate = backend.estimate
@@ -408,9 +422,15 @@ class TrackFactors:
             self._reject(candidates[i], int(worst[i]))
         # a point next to the cameras is a degenerate triangulation (tiny baseline with a
         # wrong observation), whatever angle it subtends
-        ready = (valid & (error <= gate)
-                 & (found.parallax_deg >= self.cfg["tracks.min_parallax_deg"])
-                 & (found.min_range_m >= self.cfg["tracks.min_range_m"]))
+        sound = valid & (error <= gate) & (found.min_range_m >= self.cfg["tracks.min_range_m"])
+        ready = sound & (found.parallax_deg >= self.cfg["tracks.min_parallax_deg"])
+        short = 0 if live is None else self.cfg["tracks.starved_below"] - live - int(ready.sum())
+        if short > 0:
+            low = np.flatnonzero(sound & ~ready & (found.parallax_deg
+                                                  >= self.cfg["tracks.starved_min_parallax_deg"]))
+            low = low[np.argsort(-found.parallax_deg[low], kind="stable")][:short]
+            ready[low] = True
+            self.stats.tracks_low_parallax += len(low)
         return {id(candidates[i]) for i in np.flatnonzero(ready)}
 
     def gate_predicted(self, frame: FeatureFrame, uv: np.ndarray, selected: np.ndarray,

@@ -157,6 +157,7 @@ class EstimatorStats:
     tracks_cut: int = 0  # started over: no single observation explained their failure
     features_duplicate: int = 0  # a second track on one spot in an image, left out
     tracks_to_landmarks: int = 0
+    tracks_low_parallax: int = 0  # joined a starved fixed-lag window below the usual parallax
     tracks_in_graph: int = 0
     # rows of a feature frame the core left out: another camera's, a repeated id, a
     # non-finite point (the input adapter drops these first, so from a host it stays 0)

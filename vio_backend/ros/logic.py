@@ -340,6 +340,8 @@ class NodeLogic:
             # a second track on one spot of an image (a tracker slid onto a feature)
             ("features_duplicate", stats.features_duplicate),
             ("zero_velocity_updates", stats.zero_velocity_updates),
+            # tracks that joined a starved window (a hover) below tracks.min_parallax_deg
+            ("tracks_low_parallax", stats.tracks_low_parallax),
             # the estimator's answer to IMU gaps: bridged (tracks kept) or restarted
             ("imu_gaps_bridged", stats.imu_gaps - stats.imu_gap_restarts),
             ("imu_gap_restarts", stats.imu_gap_restarts),

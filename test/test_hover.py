@@ -1,0 +1,70 @@
+"""A hover: the rig moves a few centimetres a second, and the front-end's tracks end
+after a second or two, before they span a degree of parallax inside the fixed-lag
+window. A starved window takes the tracks with the most parallax down to
+``tracks.starved_min_parallax_deg``, so the state is not left to the IMU alone."""
+import numpy as np
+import pytest
+
+from vio_backend.core.config import Config, ConfigError
+from vio_backend.core.estimator import Estimator
+from vio_backend.core.types import ImuSample, TrackingState
+from vio_backend.eval.metrics import ate
+from vio_backend.replay import trajectory_of
+from vio_backend.sim import feed
+from vio_backend.sim.bag_maker import synthetic_recording
+from vio_backend.sim.features import TrackParams
+from vio_backend.sim.trajectory import flight
+
+pytestmark = pytest.mark.slow
+
+
+@pytest.fixture(scope="module")
+def hover():
+    # up to about 7 cm/s, gentle turns, the generator's default 1.5 s mean track life
+    return synthetic_recording(Config(), TrackParams(), seed=13, duration_s=30.0,
+                               spec=flight(speed_scale=0.05, rotation_scale=0.1))
+
+
+def run(recording, **values):
+    estimator = Estimator(Config(values))
+    outputs = []
+    for event in feed.events(recording):
+        if isinstance(event, ImuSample):
+            outputs += estimator.add_imu(event)
+        else:
+            outputs += estimator.add_features(event)
+    return estimator, outputs
+
+
+def test_a_hover_stays_tracked_where_the_usual_parallax_starves_the_window(hover):
+    estimator, outputs = run(hover, backend="fixed_lag")
+    tracked = [i for i, o in enumerate(outputs) if o.state == TrackingState.TRACKING]
+    assert tracked, "vision never held the state"
+    assert all(o.state == TrackingState.TRACKING for o in outputs[tracked[0]:])
+    assert estimator.stats.tracks_low_parallax > 0
+    assert ate(trajectory_of(outputs), hover.groundtruth).rmse_m < 0.2
+    last = outputs[-1].estimate
+    truth = hover.groundtruth
+    at = int(np.searchsorted(truth.t_ns, last.t_ns))
+    assert truth.t_ns[at] == last.t_ns
+    assert np.linalg.norm(last.v_W - truth.velocities[at]) < 0.1
+
+
+def test_without_the_lower_parallax_the_hover_drifts_on_the_imu(hover):
+    estimator, outputs = run(hover, backend="fixed_lag", **{"tracks.starved_below": 0})
+    assert estimator.stats.tracks_low_parallax == 0
+    assert any(o.state == TrackingState.LOST for o in outputs)
+    assert ate(trajectory_of(outputs), hover.groundtruth).rmse_m > 0.5
+
+
+def test_isam2_keeps_the_usual_parallax(hover):
+    """iSAM2 holds every keyframe of a track, so its tracks reach the usual parallax."""
+    estimator, outputs = run(hover, backend="isam2")
+    assert estimator.stats.tracks_low_parallax == 0
+    assert ate(trajectory_of(outputs), hover.groundtruth).rmse_m < 0.25
+
+
+def test_a_starved_parallax_above_the_usual_one_is_refused():
+    with pytest.raises(ConfigError, match=r"'tracks.starved_min_parallax_deg': must not exceed "
+                                          r"tracks.min_parallax_deg \(1.0\)"):
+        Config({"tracks.starved_min_parallax_deg": 2.0})
