@@ -94,11 +94,29 @@ def test_euroc_segment(tmp_path: Path) -> None:
     assert all(len(f) == 120 for f in frames)
 
 
+def test_corridor_flight(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    """--corridor cruises along world x, and the corridor around the path keeps features
+    in view to the end (a room would be left after a few seconds)."""
+    out = tmp_path / "corridor"
+    assert simulate([str(out), "--synthetic", "--duration", "20", "--seed", "2", "--corridor",
+                     "1.5", "--speed-scale", "0.05", "--rotation-scale", "0.1",
+                     "--features-per-frame", "60"]) == 0
+    capsys.readouterr()
+    messages = list(read_messages(out, TOPICS))
+    poses = [m.posestamped_to_pose(x.msg) for x in messages if x.topic == "/groundtruth"]
+    travel = poses[-1].position - poses[0].position
+    # 3 s still, a 4 s ramp (half its length at speed), then 13 s at 1.5 m/s
+    assert abs(travel[0] - 1.5 * (2.0 + 13.0)) < 0.3 and np.abs(travel[1:]).max() < 0.3
+    frames = [m.features_from_msg(x.msg) for x in messages if x.topic == "/cam0/features"]
+    assert min(len(p.frame) for p in frames[-20:]) >= 50
+
+
 @pytest.mark.parametrize("argv, reason", [
     (["--euroc", "does-not-exist"], "does-not-exist: no such directory"),
     (["--synthetic", "--duration", "-1"], "--duration must be > 0"),
     (["--synthetic", "--outlier-fraction", "2"], "outlier_fraction must be in [0, 1)"),
     (["--synthetic", "--config", "missing.yaml"], "cannot read missing.yaml"),
+    (["--synthetic", "--corridor", "0"], "--corridor must be > 0 m/s, got 0.0"),
 ])
 def test_bad_input(tmp_path: Path, capsys: pytest.CaptureFixture, argv: list[str],
                    reason: str) -> None:

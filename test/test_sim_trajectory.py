@@ -1,5 +1,6 @@
 """The synthetic trajectory: analytic derivatives against numerical differentiation, the
-static start, the mid rest, the mount (body x up) and the room-scale envelope."""
+static start, the mid rest, the mount (body x up), the room-scale envelope and the
+corridor's cruise."""
 from __future__ import annotations
 
 from dataclasses import replace
@@ -11,7 +12,8 @@ from vio_backend.core.geometry import so3_log
 from vio_backend.sim.trajectory import (MotionSpec, SyntheticTrajectory, regular_stamps)
 
 H = 1e-4  # central differences: truncation error ~ H² · (third derivative) ~ 1e-8
-SPECS = [MotionSpec(), MotionSpec(static_s=1.0, rest=(15.0, 4.0))]
+SPECS = [MotionSpec(), MotionSpec(static_s=1.0, rest=(15.0, 4.0)),
+         MotionSpec(static_s=1.0, rest=(15.0, 4.0), cruise=(1.0, -0.3, 0.1))]
 
 
 @pytest.mark.parametrize("spec", SPECS)
@@ -71,6 +73,23 @@ def test_room_scale_motion() -> None:
     assert 0.5 < state.p_W[:, 2].min() and state.p_W[:, 2].max() < 3.5  # 4 m high room
     yaw_of_view = np.unwrap(np.arctan2(state.R_WB[:, 1, 2], state.R_WB[:, 0, 2]))
     assert np.ptp(yaw_of_view) > np.pi  # the camera sees different walls
+
+
+def test_a_cruise_is_constant_velocity_after_the_ramp() -> None:
+    """A corridor flight without swings: still for the static start, then the ramp, then
+    exactly the cruise velocity, with no acceleration for the IMU to see."""
+    spec = MotionSpec(x=(), y=(), z=(), yaw=(), pitch=(), roll=(), cruise=(1.2, 0.0, 0.0))
+    trajectory = SyntheticTrajectory(spec)
+    still = trajectory.at_seconds(np.linspace(0.0, spec.static_s, 31))
+    assert np.abs(still.v_W).max() == 0.0 and np.ptp(still.p_W, axis=0).max() == 0.0
+    end_of_ramp = spec.static_s + spec.ramp_s
+    cruise = trajectory.at_seconds(np.linspace(end_of_ramp, 40.0, 201))
+    np.testing.assert_allclose(cruise.v_W, np.tile([1.2, 0.0, 0.0], (201, 1)), atol=1e-12)
+    assert np.abs(cruise.a_W).max() == 0.0 and np.abs(cruise.omega_B).max() == 0.0
+    # the ramp covers half its length at the cruise speed, then 1.2 m each second
+    np.testing.assert_allclose(cruise.p_W[:, 0] - spec.center[0],
+                               1.2 * (0.5 * spec.ramp_s + np.linspace(0.0, 40.0 - end_of_ramp,
+                                                                      201)), atol=1e-9)
 
 
 def test_integer_stamps() -> None:

@@ -38,7 +38,7 @@ from ..io.bag import BagError, BagWriter, bag_summary, read_logged
 from ..io.groundtruth import Trajectory
 from .features import StereoParams, SyntheticFrame, TrackParams, add_cam1, synthesize_tracks
 from .imu import DEFAULT_ACC_BIAS, DEFAULT_GYRO_BIAS, ImuNoise, synthesize_imu
-from .landmarks import room_landmarks, surrounding_landmarks
+from .landmarks import corridor_landmarks, room_landmarks, surrounding_landmarks
 from .trajectory import NS_PER_S, MotionSpec, SyntheticTrajectory, regular_stamps
 
 CAMERA_RATE_HZ = 20.0
@@ -154,7 +154,8 @@ def synthetic_recording(cfg: Any, params: TrackParams, seed: int, duration_s: fl
                         acc_bias: tuple[float, float, float] = DEFAULT_ACC_BIAS,
                         landmark_density_per_m2: float = 8.0, *,
                         stereo: StereoParams | None = None) -> Recording:
-    """A fully synthetic recording in a 10 m x 10 m x 4 m room. The ground truth (at the
+    """A fully synthetic recording in a 10 m x 10 m x 4 m room (with a cruise, a 3 m wide
+    corridor along its path: ``corridor_landmarks``). The ground truth (at the
     IMU rate) also carries the true velocity and biases. With ``stereo``, cam1 (the
     configuration's ``camera1.*``) sees the same landmarks."""
     if duration_s <= 0:
@@ -172,7 +173,10 @@ def synthetic_recording(cfg: Any, params: TrackParams, seed: int, duration_s: fl
 
     stamps = regular_stamps(t0, t_end, CAMERA_RATE_HZ)
     at_images = trajectory.at(stamps)
-    landmarks = room_landmarks(rng_landmarks, density_per_m2=landmark_density_per_m2)
+    if any(spec.cruise):  # a cruise leaves any room: a corridor along its path
+        landmarks = corridor_landmarks(truth.p_W, rng_landmarks, landmark_density_per_m2)
+    else:
+        landmarks = room_landmarks(rng_landmarks, density_per_m2=landmark_density_per_m2)
     frames = list(synthesize_tracks(landmarks, stamps, at_images.R_WB, at_images.p_W,
                                     CameraModel.from_config(cfg), cfg.T_BC, params, rng_tracks))
     frames = _with_cam1(frames, landmarks, at_images.R_WB, at_images.p_W, cfg, params, stereo,

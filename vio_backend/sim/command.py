@@ -100,6 +100,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--rotation-scale", type=float, default=1.0, metavar="F",
                         help="synthetic: scale its yaw, pitch and roll swings (1 turns at "
                              "up to about 1.1 rad/s, 0.2 gently; default 1)")
+    parser.add_argument("--corridor", type=float, metavar="M_PER_S",
+                        help="synthetic: cruise down a corridor along world x at this "
+                             "constant speed, on top of the flight (make its swings small "
+                             "with --speed-scale and --rotation-scale: 0.05 and 0.1 give "
+                             "a straight, steady corridor flight)")
     parser.add_argument("--rest", type=float, nargs=2, metavar=("START", "DURATION"),
                         help="synthetic: also rest for DURATION s from START s")
     parser.add_argument("--config", type=Path, metavar="FILE",
@@ -140,9 +145,12 @@ def _record(args: argparse.Namespace, cfg: object, params: TrackParams,
         raise ValueError("--moving-start and --static-start exclude each other")
     if args.speed_scale <= 0 or args.rotation_scale < 0:
         raise ValueError("--speed-scale must be > 0 and --rotation-scale >= 0")
+    if args.corridor is not None and not args.corridor > 0:
+        raise ValueError(f"--corridor must be > 0 m/s, got {args.corridor}")
     spec = replace(flight(args.speed_scale, args.rotation_scale, args.moving_start,
                           args.static_start),
-                   rest=None if args.rest is None else (args.rest[0], args.rest[1]))
+                   rest=None if args.rest is None else (args.rest[0], args.rest[1]),
+                   cruise=(args.corridor or 0.0, 0.0, 0.0))
     return synthetic_recording(cfg, params, args.seed,
                                60.0 if args.duration is None else args.duration, spec,
                                args.imu_noise, tuple(args.gyro_bias), tuple(args.acc_bias),

@@ -1,6 +1,6 @@
 """Landmark maps: 3D points for the simulated camera to see.
 
-Both the synthetic room and the EuRoC halls are rooms, so landmarks sit in a shell around a
+The synthetic room, the corridor and the EuRoC halls are all boxes, so landmarks sit in a shell around a
 box: each face of the box gets points in proportion to its area, placed between an inner
 and an outer boundary, which gives depth variety instead of perfectly flat walls. Seen from
 inside the box the walls are never occluded by each other, so visibility is purely
@@ -65,3 +65,18 @@ def surrounding_landmarks(positions: np.ndarray, rng: np.random.Generator,
     near_hi = np.array([wall_margin_m[0], wall_margin_m[0], ceiling_margin_m[0]])
     far_hi = np.array([wall_margin_m[1], wall_margin_m[1], ceiling_margin_m[1]])
     return shell_landmarks(lo - near, hi + near_hi, lo - far, hi + far_hi, density_per_m2, rng)
+
+
+def corridor_landmarks(positions: np.ndarray, rng: np.random.Generator,
+                       density_per_m2: float = 8.0, half_width_m: float = 1.5,
+                       height_m: float = 3.0, end_margin_m: float = 5.0,
+                       jitter_m: float = 0.1) -> np.ndarray:
+    """A corridor along world x around a path ``positions`` (N, 3): walls
+    ``half_width_m`` beside its widest sideways excursions, the floor at z = 0, the ceiling
+    at ``height_m`` (or 1 m above the path), and end walls ``end_margin_m`` beyond it."""
+    p = np.asarray(positions, dtype=float).reshape(-1, 3)
+    lo, hi = p.min(axis=0), p.max(axis=0)
+    return room_landmarks(rng, density_per_m2,
+                          (lo[0] - end_margin_m, lo[1] - half_width_m, 0.0),
+                          (hi[0] + end_margin_m, hi[1] + half_width_m,
+                           max(height_m, hi[2] + 1.0)), jitter_m)

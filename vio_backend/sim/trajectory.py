@@ -14,6 +14,7 @@ Shape of the motion:
   makes the body (IMU) x axis point up, as on the EuRoC MAV (a static EuRoC IMU reads about
   +9.8 on x); EuRoC's cam0 looks along body z, so the camera looks horizontally and yaw
   sweeps it across the walls;
+- an optional cruise: a constant velocity added over the ramp (a corridor flight);
 - an optional rest in the middle, made by warping time: the motion runs on τ(t) with
   τ' = 1 − r(t), where r rises smoothly to 1 for the rest and falls back; while r = 1 the
   rig is exactly still.
@@ -64,6 +65,9 @@ class MotionSpec:
     pitch: Terms = (Sinusoid(0.12, 0.19, 0.4),)
     roll: Terms = (Sinusoid(0.10, 0.23, 0.9),)
     rest: tuple[float, float] | None = None  # (start_s, duration_s) of a rest, if any
+    # a constant world velocity [m/s] on top of the sinusoids, reached over the ramp: a
+    # cruise down a corridor, where the IMU sees no acceleration (scale is not observed)
+    cruise: tuple[float, float, float] = (0.0, 0.0, 0.0)
     rest_transition_s: float = 1.5
 
 
@@ -190,6 +194,12 @@ class SyntheticTrajectory:
             p[:, axis] = spec.center[axis] + F
             v[:, axis] = dF * dtau                      # chain rule through τ(t)
             a[:, axis] = ddF * dtau**2 + dF * ddtau
+        if any(spec.cruise):  # ∫e dτ: its derivatives are e and e' with respect to τ
+            travel = spec.ramp_s * _smoothstep_integral((tau - spec.static_s) / spec.ramp_s)
+            cruise = np.asarray(spec.cruise, dtype=float)
+            p += np.outer(travel, cruise)
+            v += np.outer(e * dtau, cruise)
+            a += np.outer(de * dtau**2 + e * ddtau, cruise)
 
         yaw, dyaw, _ = enveloped(spec.yaw)
         pitch, dpitch, _ = enveloped(spec.pitch)
