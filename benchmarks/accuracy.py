@@ -1,13 +1,16 @@
 """ATE of configuration variants against the default, on several inputs at once.
 
-    python benchmarks/accuracy.py [-o KEY=VALUE ...] ... [--seeds 6] [--duration 30]
-                                  [--euroc V1_02_medium ...] [--bag-copies 8] [--workers 2]
-                                  [--json out.json]
+    python benchmarks/accuracy.py [-o KEY=VALUE ...] ... [--seeds 6] [--first-seed 1]
+                                  [--duration 30] [--flight room|hover|slow|corridor]
+                                  [--track-life 30] [--euroc V1_02_medium ...]
+                                  [--bag-copies 8] [--workers 2] [--json out.json]
 
 Each ``-o`` group is one variant (``-o fixed_lag.max_landmarks=30 -o backend=isam2`` is two
 variants; ``-o 'a=1,b=2'`` sets two parameters in one). Every variant runs on the same
 inputs as the default configuration:
-- seeded synthetic room flights (``--seeds``, ``--duration`` s each),
+- seeded synthetic flights (``--seeds`` from ``--first-seed``, ``--duration`` s each) of
+  one kind (``--flight``, see FLIGHTS: the room flight, or low excitation: a hover, a slow
+  flight, a corridor at constant speed), with tracks of ``--track-life`` images' mean life,
 - real-IMU EuRoC sequences from shared/data with synthesized tracks (``--euroc``),
 - the bundled bag, and with ``--bag-copies N`` N copies of it, copy s with a few IMU
   samples set to NaN after 22 s, placed by seed s: the bag's own run-to-run spread (the
@@ -25,6 +28,7 @@ import statistics
 import sys
 import tempfile
 from concurrent.futures import ProcessPoolExecutor
+from dataclasses import replace
 from pathlib import Path
 
 import yaml
@@ -37,10 +41,20 @@ from vio_backend.replay import run_replay, trajectory_of
 from vio_backend.sim import feed
 from vio_backend.sim.bag_maker import euroc_recording, synthetic_recording
 from vio_backend.sim.features import TrackParams
+from vio_backend.sim.trajectory import MotionSpec, flight
 
 REPO = Path(__file__).resolve().parents[1]
 BUNDLED = REPO / "bags" / "mh01_features"
 EUROC = REPO.parent / "shared" / "data" / "euroc"
+# the synthetic flights, as `vio-backend simulate --synthetic` makes them with
+# --speed-scale, --rotation-scale and --corridor (README, "Low excitation")
+FLIGHTS: dict[str, MotionSpec] = {
+    "room": flight(),
+    "hover": flight(0.05, 0.1),
+    "slow": flight(0.2, 0.1),
+    "corridor": replace(flight(0.05, 0.1), cruise=(1.0, 0.0, 0.0)),
+}
+Job = tuple[str, str, dict, float, str, float]  # kind, name, overrides, duration, flight, life
 
 
 def parse_variant(text: str) -> dict:
@@ -54,9 +68,9 @@ def parse_variant(text: str) -> dict:
     return variant
 
 
-def run_one(job: tuple[str, str, dict, float]) -> float:
+def run_one(job: Job) -> float:
     """ATE [m] of one input under one configuration (in a worker process)."""
-    kind, name, overrides, duration = job
+    kind, name, overrides, duration, motion, life = job
     if kind == "bag":
         with tempfile.TemporaryDirectory() as out:
             result = run_replay(name, out, load_config(None, overrides), stream=None)
@@ -75,7 +89,9 @@ def run_one(job: tuple[str, str, dict, float]) -> float:
         return float(result.metrics["ate_rmse_m"])
     cfg = Config(overrides)
     if kind == "synthetic":
-        recording = synthetic_recording(cfg, TrackParams(), seed=int(name), duration_s=duration)
+        recording = synthetic_recording(cfg, TrackParams(mean_lifetime_frames=life),
+                                        seed=int(name), duration_s=duration,
+                                        spec=FLIGHTS[motion])
     else:
         recording = euroc_recording(EUROC / name, cfg, TrackParams(), seed=1)
     outputs = feed.run(Estimator(cfg), recording)
@@ -87,7 +103,13 @@ def main() -> int:
     parser.add_argument("-o", dest="variants", action="append", default=[],
                         help="one variant: KEY=VALUE[,KEY=VALUE...]")
     parser.add_argument("--seeds", type=int, default=6)
+    parser.add_argument("--first-seed", type=int, default=1,
+                        help="the synthetic seeds are first-seed .. first-seed + seeds - 1")
     parser.add_argument("--duration", type=float, default=30.0)
+    parser.add_argument("--flight", choices=sorted(FLIGHTS), default="room",
+                        help="the synthetic flights' motion (default room)")
+    parser.add_argument("--track-life", type=float, default=TrackParams.mean_lifetime_frames,
+                        help="synthetic tracks' mean life [images] (default 30)")
     parser.add_argument("--euroc", nargs="*", default=["V1_02_medium"])
     parser.add_argument("--no-bag", action="store_true", help="skip the bundled bag")
     parser.add_argument("--bag-copies", type=int, default=0,
@@ -96,11 +118,13 @@ def main() -> int:
     parser.add_argument("--json")
     args = parser.parse_args()
     variants = [{}] + [parse_variant(v) for v in args.variants]
-    inputs = [("synthetic", str(s)) for s in range(1, args.seeds + 1)]
+    inputs = [("synthetic", str(s))
+              for s in range(args.first_seed, args.first_seed + args.seeds)]
     inputs += [("euroc", name) for name in args.euroc]
     inputs += [] if args.no_bag else [("bag", str(BUNDLED))]
     inputs += [("bag-copy", str(s)) for s in range(1, args.bag_copies + 1)]
-    jobs = [(kind, name, variant, args.duration) for variant in variants for kind, name in inputs]
+    jobs = [(kind, name, variant, args.duration, args.flight, args.track_life)
+            for variant in variants for kind, name in inputs]
     with ProcessPoolExecutor(args.workers) as pool:
         results = list(pool.map(run_one, jobs))
     table = [results[i * len(inputs):(i + 1) * len(inputs)] for i in range(len(variants))]
