@@ -3,6 +3,9 @@ EuRoC segment (shared data), and one-line failures."""
 from __future__ import annotations
 
 import argparse
+import os
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -124,6 +127,19 @@ def test_bad_input(tmp_path: Path, capsys: pytest.CaptureFixture, argv: list[str
     err = capsys.readouterr().err.strip()
     assert reason in err and "\n" not in err
     assert not (tmp_path / "out").exists()
+
+
+def test_a_reader_that_leaves_ends_the_command_quietly(tmp_path: Path) -> None:
+    """`vio-backend ... | head`: the pipe closes before the summary line is written."""
+    read, write = os.pipe()
+    os.close(read)
+    with os.fdopen(write, "wb") as stdout:
+        done = subprocess.run([sys.executable, "-m", "vio_backend.cli", "simulate",
+                               str(tmp_path / "bag"), "--synthetic", "--duration", "1"],
+                              stdout=stdout, stderr=subprocess.PIPE, text=True, timeout=120)
+    assert done.returncode == 141, done.stderr
+    assert done.stderr == ""
+    assert (tmp_path / "bag" / "metadata.yaml").is_file()
 
 
 def test_existing_output(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:

@@ -5,16 +5,20 @@
 
 Unusable input ends with a one-line reason on stderr and a non-zero exit code:
 2 when nothing could be done (missing or unreadable bag, bad configuration), 1 when a
-replay stopped part-way (its outputs so far are written).
+replay stopped part-way (its outputs so far are written). When the reader of the standard
+output goes away (``| head``), the command ends quietly with 141, as a shell reports a
+process ended by SIGPIPE.
 """
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from pathlib import Path
 
 EXIT_PARTIAL = 1
 EXIT_UNUSABLE = 2
+EXIT_BROKEN_PIPE = 141  # 128 + SIGPIPE
 
 
 def _replay(args: argparse.Namespace) -> int:
@@ -78,7 +82,15 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    return args.func(args)
+    try:
+        code = args.func(args)
+        sys.stdout.flush()  # a closed pipe shows here, not in the interpreter's exit
+    except BrokenPipeError:
+        # nothing more can reach the reader; stdout goes to devnull so that the flush at
+        # exit does not raise again (the recipe of Python's signal module documentation)
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return EXIT_BROKEN_PIPE
+    return code
 
 
 if __name__ == "__main__":
