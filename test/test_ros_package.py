@@ -190,3 +190,14 @@ def test_stereo_with_a_monocular_configuration_is_refused(monkeypatch):
     with pytest.raises(RuntimeError, match="cameras.count 1"):
         launch_actions(monkeypatch, stereo="true", config=mono)
 
+
+
+def test_the_command_line_reports_the_package_xml_version(capsys):
+    """The pip-installed distribution and the ROS package carry one version."""
+    from vio_backend import cli
+
+    with pytest.raises(SystemExit) as stop:
+        cli.main(["--version"])
+    assert stop.value.code == 0
+    version = ET.parse(REPO / "package.xml").getroot().findtext("version")
+    assert capsys.readouterr().out.strip() == f"vio-backend {version}"
