@@ -207,11 +207,12 @@ class TrackFactors:
         outlier, or the oldest beyond ``tracks.max_observations``), the factor is rebuilt
         and the old one goes by slot in the same update. Other tracks join once
         ``_ready_to_join`` (with a lower parallax when a fixed-lag window starves and
-        ``lower_parallax`` allows it, see there). In a fixed-lag window with the 'landmark' edge policy, a smart
-        track about to lose its oldest keyframe to marginalization becomes an explicit
-        landmark first (see ``_to_landmark``); a landmark track then gets one projection
-        factor per new observation. A track that ended keeps its factors, and is still
-        turned into a landmark while its smart factor is in the window.
+        ``lower_parallax`` allows it, see there). In a fixed-lag window with the
+        'landmark' edge policy, a smart track about to lose its oldest keyframe to
+        marginalization becomes an explicit landmark first (see ``_to_landmark``); a
+        landmark track then gets one projection factor per new observation. A track that
+        ended keeps its factors, and is still turned into a landmark while its smart factor
+        is in the window.
         """
         in_window = _window_keyframes(backend, k)
         leaving = self._leaving_keyframes(backend, t_ns)
@@ -237,11 +238,11 @@ class TrackFactors:
                 if not track.ended and (len(track) >= self.cfg["tracks.min_observations"]
                                         or track.is_stereo()):
                     candidates.append(track)
-        starving = None
+        live = None
         if in_window is not None and lower_parallax:
-            starving = sum(1 for t in self.tracks.tracks.values()
-                           if t.in_graph or t.landmark is not None)
-        joining = self._ready_to_join(backend, candidates, k, predicted, starving)
+            live = sum(1 for t in self.tracks.tracks.values()
+                       if t.in_graph or t.landmark is not None)
+        joining = self._ready_to_join(backend, candidates, k, predicted, live)
         promoted = self._to_promote(backend, tracks, leaving)
         for track in tracks:
             if track.landmark is not None:

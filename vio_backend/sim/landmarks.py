@@ -1,10 +1,10 @@
 """Landmark maps: 3D points for the simulated camera to see.
 
-The synthetic room, the corridor and the EuRoC halls are all boxes, so landmarks sit in a shell around a
-box: each face of the box gets points in proportion to its area, placed between an inner
-and an outer boundary, which gives depth variety instead of perfectly flat walls. Seen from
-inside the box the walls are never occluded by each other, so visibility is purely
-geometric (in front of the camera and inside the image).
+The synthetic room, the corridor and the EuRoC halls are all boxes, so landmarks sit in a
+shell around a box: each face of the box gets points in proportion to its area, placed
+between an inner and an outer boundary, which gives depth variety instead of perfectly
+flat walls. Seen from inside the box the walls are never occluded by each other, so
+visibility is purely geometric (in front of the camera and inside the image).
 """
 from __future__ import annotations
 
