@@ -30,12 +30,8 @@ def run_without_images(cfg: Config, recording, gap_s: float):
     t0 = int(recording.imu_t_ns[0])
     lo, hi = t0 + int(GAP_AT_S * 1e9), t0 + int((GAP_AT_S + gap_s) * 1e9)
     estimator = Estimator(cfg)
-    outputs = []
-    for event in feed.events(recording):
-        if isinstance(event, ImuSample):
-            outputs += estimator.add_imu(event)
-        elif not lo <= event.t_ns < hi:
-            outputs += estimator.add_features(event)
+    outputs = feed.run(estimator, recording,
+                       skip=lambda e: not isinstance(e, ImuSample) and lo <= e.t_ns < hi)
     return estimator, outputs, hi
 
 

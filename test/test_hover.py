@@ -7,7 +7,7 @@ import pytest
 
 from vio_backend.core.config import Config, ConfigError
 from vio_backend.core.estimator import Estimator
-from vio_backend.core.types import ImuSample, TrackingState
+from vio_backend.core.types import TrackingState
 from vio_backend.eval.metrics import ate
 from vio_backend.replay import trajectory_of
 from vio_backend.sim import feed
@@ -27,13 +27,7 @@ def hover():
 
 def run(recording, **values):
     estimator = Estimator(Config(values))
-    outputs = []
-    for event in feed.events(recording):
-        if isinstance(event, ImuSample):
-            outputs += estimator.add_imu(event)
-        else:
-            outputs += estimator.add_features(event)
-    return estimator, outputs
+    return estimator, feed.run(estimator, recording)
 
 
 def test_a_hover_stays_tracked_where_the_usual_parallax_starves_the_window(hover):

@@ -29,13 +29,8 @@ def run_with_gap(cfg, recording):
     t0 = int(recording.imu_t_ns[0])
     lo, hi = t0 + int(GAP_AT_S * 1e9), t0 + int((GAP_AT_S + GAP_S) * 1e9)
     estimator = Estimator(cfg)
-    outputs = []
-    for event in feed.events(recording):
-        if isinstance(event, ImuSample):
-            if not lo <= event.t_ns < hi:
-                outputs += estimator.add_imu(event)
-        else:
-            outputs += estimator.add_features(event)
+    outputs = feed.run(estimator, recording,
+                       skip=lambda e: isinstance(e, ImuSample) and lo <= e.t_ns < hi)
     return estimator, outputs, hi
 
 

@@ -6,7 +6,7 @@ the same stamp).
 """
 from __future__ import annotations
 
-from typing import Iterator
+from typing import Callable, Iterator
 
 from ..core.estimator import Estimator, KeyframeOutput
 from ..core.types import FeatureFrame, ImuSample
@@ -23,12 +23,16 @@ def events(recording: Recording) -> Iterator[ImuSample | FeatureFrame]:
             j += 1
 
 
-def run(estimator: Estimator, recording: Recording,
-        keep_features: bool = True) -> list[KeyframeOutput]:
+def run(estimator: Estimator, recording: Recording, keep_features: bool = True,
+        skip: Callable[[ImuSample | FeatureFrame], bool] | None = None
+        ) -> list[KeyframeOutput]:
     """All keyframe outputs of one pass; ``keep_features=False`` sends every image empty
-    (the same timing, no vision) to show what vision contributes."""
+    (the same timing, no vision) to show what vision contributes; the events ``skip``
+    picks are never delivered (a gap in the IMU or in the images)."""
     outputs: list[KeyframeOutput] = []
     for event in events(recording):
+        if skip is not None and skip(event):
+            continue
         if isinstance(event, ImuSample):
             outputs += estimator.add_imu(event)
         elif keep_features:
