@@ -109,6 +109,7 @@ vio_backend:
       velocity_sigma: 0.01
       position_sigma: 0.002
       rotation_sigma: 0.002
+      confirm_s: 0.5
     keyframe:
       min_interval_s: 0.1
       max_interval_s: 0.3

@@ -46,9 +46,12 @@ def test_a_hover_stays_tracked_where_the_usual_parallax_starves_the_window(hover
 
 def test_without_the_lower_parallax_the_hover_drifts_on_the_imu(hover):
     estimator, outputs = run(hover, backend="fixed_lag", **{"tracks.starved_below": 0})
+    _, with_rule = run(hover, backend="fixed_lag")
     assert estimator.stats.tracks_low_parallax == 0
-    assert any(o.state == TrackingState.LOST for o in outputs)
-    assert ate(trajectory_of(outputs), hover.groundtruth).rmse_m > 0.5
+    lost = [o.estimate.t_ns for o in outputs if o.state == TrackingState.LOST]
+    assert len(lost) >= 3 and lost[-1] - lost[0] >= 0.6e9  # the IMU alone, for a while
+    assert (ate(trajectory_of(outputs), hover.groundtruth).rmse_m
+            > 1.2 * ate(trajectory_of(with_rule), hover.groundtruth).rmse_m)
 
 
 def test_isam2_keeps_the_usual_parallax(hover):

@@ -175,6 +175,10 @@ PARAMETERS: tuple[ParamSpec, ...] = (
        "keyframes at rest [m].", min=1e-6),
     _p("zupt.rotation_sigma", 0.002, "Sigma of the no-motion rotation between two keyframes at "
        "rest [rad].", min=1e-6),
+    _p("zupt.confirm_s", 0.5, "A keyframe's zero-velocity update waits until the rest has "
+       "held this long after it: the rest test sees a gentle start of motion late, and a "
+       "zero velocity imposed on a rig that has begun to move costs the scale (0: at once) "
+       "[s].", min=0.0, max=5.0),
     # --- Keyframes ---
     _p("keyframe.min_interval_s", 0.1, "No two keyframes closer than this [s].", min=0.0),
     _p("keyframe.max_interval_s", 0.3, "A keyframe at least this often [s].", min=0.01, max=10.0),
@@ -405,6 +409,11 @@ class Config:
             raise ConfigError("tracks.starved_min_parallax_deg",
                               f"must not exceed tracks.min_parallax_deg "
                               f"({self['tracks.min_parallax_deg']})")
+        if (self["backend"] == "fixed_lag" and self["fixed_lag.lag_keyframes"] == 0
+                and self["zupt.confirm_s"] >= self["fixed_lag.lag_s"]):
+            raise ConfigError("zupt.confirm_s", f"must be below fixed_lag.lag_s "
+                              f"({self['fixed_lag.lag_s']}): a keyframe marginalized before "
+                              "its rest is confirmed never gets its update")
         if self["keyframe.min_interval_s"] > self["keyframe.max_interval_s"]:
             raise ConfigError("keyframe.min_interval_s",
                               f"must not exceed keyframe.max_interval_s "

@@ -136,6 +136,9 @@ class Estimator:
         self._last_vision_ns: int | None = None
         self._next_index = 0
         self._rest_window_ns = int(cfg["init.rest_window_s"] * 1e9)
+        # keyframes at rest whose zero-velocity update waits for the rest to hold on
+        self._rest_unconfirmed: list[tuple[int, int]] = []
+        self._zupt_confirm_ns = int(cfg["zupt.confirm_s"] * 1e9)
         # while waiting: the recent frames a start in motion is tried on, when it may be
         # tried next, when the wait began and how many tries it took
         self._init_frames: deque[FeatureFrame] = deque()
@@ -377,6 +380,7 @@ class Estimator:
         blocks; a correlation between them is not carried."""
         k = self._next_index
         self._next_index += 1
+        self._rest_unconfirmed.clear()
         factors = gtsam.NonlinearFactorGraph()
         factors.add(gtsam.PriorFactorPose3(X(k), state.pose,
                                            gtsam.noiseModel.Gaussian.Covariance(state.pose_cov)))
@@ -427,8 +431,8 @@ class Estimator:
         values.insert(V(k), velocity_k)
         values.insert(B(k), last.bias)
         at_rest = self._at_rest(last.t_ns, frame.t_ns, decision)
-        if at_rest:
-            self._add_zero_motion(factors, k)
+        for j in self._confirmed_rest(k, frame.t_ns, at_rest):
+            self._add_zero_motion(factors, j)
 
         first_smart = factors.size()
         # across a gap the prediction is too uncertain to gate new observations with
@@ -518,6 +522,25 @@ class Estimator:
         return (np.linalg.norm(acc[recent].mean(axis=0) - check.mean_acc) <= self.rest.acc_drift
                 and np.linalg.norm(gyro[recent].mean(axis=0) - check.mean_gyro)
                 <= self.rest.gyro_drift)
+
+    def _confirmed_rest(self, k: int, t_ns: int, at_rest: bool) -> list[int]:
+        """The keyframes whose rest is now confirmed: every keyframe's rest test since
+        each of them, ``zupt.confirm_s`` long, passed. A gentle start of motion passes the
+        test for a while (the window's means change little, the features hardly move), and
+        a zero velocity imposed then pulls the scale and the accelerometer bias; waiting
+        lets the later tests, which see the motion, withdraw it. A keyframe that has left
+        the graph since (a restart, or the window moved on) is not updated."""
+        if not at_rest:
+            self._rest_unconfirmed.clear()
+            return []
+        self._rest_unconfirmed.append((k, t_ns))
+        ready = [j for j, t in self._rest_unconfirmed if t_ns - t >= self._zupt_confirm_ns]
+        del self._rest_unconfirmed[:len(ready)]
+        return [j for j in ready if j == k or self._in_graph(X(j - 1), X(j))]
+
+    def _in_graph(self, *keys: int) -> bool:
+        return self._backend is not None and all(self._backend.estimate.exists(key)
+                                                 for key in keys)
 
     def _add_zero_motion(self, factors: gtsam.NonlinearFactorGraph, k: int) -> None:
         cfg = self.cfg
