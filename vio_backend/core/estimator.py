@@ -448,6 +448,7 @@ class Estimator:
         blind = not bridged and frame.t_ns - last.t_ns > BLIND_INTERVAL_NS
         self.stats.camera_gaps += int(blind)
         solve_start = time.perf_counter()
+        regularized = getattr(self._backend, "regularized", 0)
         try:
             slots = self._backend.update(factors, values, stamps, changes.remove,
                                          changes.affected())
@@ -455,6 +456,7 @@ class Estimator:
                 self._backend.refine(BRIDGE_ITERATIONS)
         except SolverError as exc:
             return self._recover(frame, str(exc), start)
+        self.stats.solves_regularized += getattr(self._backend, "regularized", 0) - regularized
         solve_ms = (time.perf_counter() - solve_start) * 1e3
         self._next_index += 1
         self.vision.remove_next = []

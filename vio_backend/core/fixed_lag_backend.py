@@ -55,6 +55,10 @@ from .keys import symbol_chr
 LAMBDA_INITIAL = 1e2
 LAMBDA_FACTOR = 10.0
 LAMBDA_MAX = 1e7
+# The pull [information units] on every variable when the window's system is not
+# positive definite: against the 1e4-1e7 a solved pose, velocity or bias has, it only
+# decides the directions nothing else does (a point's depth: σ 0.1 m).
+REGULARIZATION = 1e2
 STATE_CHARS = ("x", "v", "b")
 
 
@@ -72,10 +76,14 @@ class Marginalization:
 
 
 def schur_prior(factors: gtsam.NonlinearFactorGraph, values: gtsam.Values,
-                keys: list[int]) -> tuple[list[gtsam.GaussianFactor], list[int]]:
+                keys: list[int], pull: float = 0.0
+                ) -> tuple[list[gtsam.GaussianFactor], list[int]]:
     """Linearize ``factors`` at ``values`` and eliminate ``keys``: the Gaussian factors left
-    on the other variables, and those variables (the separator)."""
+    on the other variables, and those variables (the separator). ``pull`` > 0 adds
+    pull·|δ|² on ``keys`` first (see ``FixedLagBackend._marginalize``)."""
     linear = factors.linearize(values)
+    if pull > 0.0:
+        linear = _damped(linear, _subset(values, keys), pull, {})
     ordering = gtsam.Ordering()
     for key in keys:
         ordering.push_back(key)
@@ -115,6 +123,7 @@ class FixedLagBackend:
         self.folded_slots: set[int] = set()  # factors folded into the prior by the last update
         self.prior_points: dict[int, gtsam.Values] = {}  # linearization point x0 of each prior
         self.marginalizations = 0
+        self.regularized = 0  # eliminations that needed REGULARIZATION
 
     # ------------------------------------------------------------------ interface
     def update(self, factors: gtsam.NonlinearFactorGraph, values: gtsam.Values,
@@ -246,8 +255,7 @@ class FixedLagBackend:
         for _ in range(iterations or self.max_iterations):
             linear = graph.linearize(self._theta)
             self._linear = linear
-            self._tree = linear.eliminateMultifrontal(gtsam.Ordering.ColamdConstrainedLastGaussianFactorGraph(
-                linear, [key for key in self._newest if self._theta.exists(key)]))
+            self._tree = self._eliminate(linear)
             step = self._step = self._tree.optimize()
             candidate = self._theta.retract(step)
             new_error = graph.error(candidate)
@@ -267,6 +275,24 @@ class FixedLagBackend:
             if converged:
                 return point
         return point
+
+    def _eliminate(self, linear: gtsam.GaussianFactorGraph) -> gtsam.GaussianBayesTree:
+        """The window's elimination, the newest keyframe's states last. A system that is
+        not positive definite (a landmark seen along nearly one ray that lost its depth
+        with an observation the gate took, or rounding in the dense prior) is eliminated
+        again with a weak pull of every variable towards where it is (``REGULARIZATION``,
+        counted in ``regularized``): a restart of the graph would lose far more."""
+        newest = [key for key in self._newest if self._theta.exists(key)]
+        try:
+            return linear.eliminateMultifrontal(
+                gtsam.Ordering.ColamdConstrainedLastGaussianFactorGraph(linear, newest))
+        except RuntimeError as exc:
+            if "Indeterminate linear system" not in str(exc):
+                raise
+        self.regularized += 1
+        damped = _damped(linear, self._theta, REGULARIZATION, self._delta)
+        return damped.eliminateMultifrontal(
+            gtsam.Ordering.ColamdConstrainedLastGaussianFactorGraph(damped, newest))
 
     def _accept(self, candidate: gtsam.Values, step: gtsam.VectorValues) -> None:
         """Move the linearization point to ``candidate``, except for the FEJ landmarks,
@@ -310,7 +336,15 @@ class FixedLagBackend:
         sources = gtsam.NonlinearFactorGraph()
         for factor in folded:
             sources.add(factor)
-        gaussians, separator = schur_prior(sources, self._theta, keys)
+        try:
+            gaussians, separator = schur_prior(sources, self._theta, keys)
+        except RuntimeError as exc:
+            # a leaving landmark without depth: the pull keeps its depth where it is and
+            # passes on a little less than all of what the rest of it tells the window
+            if "Indeterminate linear system" not in str(exc):
+                raise
+            self.regularized += 1
+            gaussians, separator = schur_prior(sources, self._theta, keys, REGULARIZATION)
         # the ablation's history rebuilds priors from the leaving states' last estimate
         marginal_values = None if self.fej else _subset(self._evaluation_point(), keys)
         for slot in slots:
@@ -373,6 +407,12 @@ def _solve(linear: gtsam.GaussianFactorGraph, theta: gtsam.Values, lam: float,
     (δ_now: the offsets of the FEJ landmarks, zero elsewhere)."""
     if lam == 0.0:
         return linear.optimize()
+    return _damped(linear, theta, lam, targets).optimize()
+
+
+def _damped(linear: gtsam.GaussianFactorGraph, theta: gtsam.Values, lam: float,
+            targets: dict[int, np.ndarray]) -> gtsam.GaussianFactorGraph:
+    """``linear`` with λ|δ − δ_now|² on every variable of ``theta`` (see ``_solve``)."""
     damped = gtsam.GaussianFactorGraph()
     damped.push_back(linear)
     zero = theta.zeroVectors()
@@ -381,7 +421,7 @@ def _solve(linear: gtsam.GaussianFactorGraph, theta: gtsam.Values, lam: float,
         damped.push_back(gtsam.JacobianFactor(
             key, np.eye(dim), targets.get(key, np.zeros(dim)),
             gtsam.noiseModel.Isotropic.Sigma(dim, 1 / np.sqrt(lam))))
-    return damped.optimize()
+    return damped
 
 
 def _root_covariance(tree: gtsam.GaussianBayesTree, step: gtsam.VectorValues,

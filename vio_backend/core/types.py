@@ -145,6 +145,7 @@ class EstimatorStats:
     frames_without_features: int = 0
     frames_in_imu_gaps: int = 0
     solver_failures: int = 0
+    solves_regularized: int = 0  # a fixed-lag system not positive definite, solved anyway
     divergences: int = 0
     imu_gaps: int = 0  # bridged or restarted
     imu_gap_restarts: int = 0

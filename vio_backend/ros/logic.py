@@ -331,6 +331,9 @@ class NodeLogic:
             ("input_lag_worst_ms", f"{self.load.worst_lag_ns * 1e-6:.0f}"),
             ("effort_raised", self.load.raised),
             ("solver_failures", stats.solver_failures),
+            # fixed-lag systems that were not positive definite (a point without depth),
+            # solved with a weak pull instead of a restart
+            ("solves_regularized", stats.solves_regularized),
             ("divergences", stats.divergences),
             ("resets", stats.resets),
             *_init_values(est.init_info),
