@@ -2,7 +2,7 @@
 
     python benchmarks/accuracy.py [-o KEY=VALUE ...] ... [--seeds 6] [--first-seed 1]
                                   [--duration 30] [--flight room|hover|slow|corridor]
-                                  [--track-life 30] [--euroc V1_02_medium ...]
+                                  [--track-life 30] [--tracks 120] [--euroc V1_02_medium ...]
                                   [--bag-copies 8] [--workers 2] [--json out.json]
 
 Each ``-o`` group is one variant (``-o fixed_lag.max_landmarks=30 -o backend=isam2`` is two
@@ -10,7 +10,8 @@ variants; ``-o 'a=1,b=2'`` sets two parameters in one). Every variant runs on th
 inputs as the default configuration:
 - seeded synthetic flights (``--seeds`` from ``--first-seed``, ``--duration`` s each) of
   one kind (``--flight``, see FLIGHTS: the room flight, or low excitation: a hover, a slow
-  flight, a corridor at constant speed), with tracks of ``--track-life`` images' mean life,
+  flight, a corridor at constant speed), with ``--tracks`` tracks per image of
+  ``--track-life`` images' mean life,
 - real-IMU EuRoC sequences from shared/data with synthesized tracks (``--euroc``),
 - the bundled bag, and with ``--bag-copies N`` N copies of it, copy s with a few IMU
   samples set to NaN after 22 s, placed by seed s: the bag's own run-to-run spread (the
@@ -54,7 +55,8 @@ FLIGHTS: dict[str, MotionSpec] = {
     "slow": flight(0.2, 0.1),
     "corridor": replace(flight(0.05, 0.1), cruise=(1.0, 0.0, 0.0)),
 }
-Job = tuple[str, str, dict, float, str, float]  # kind, name, overrides, duration, flight, life
+# kind, name, overrides, duration, flight, track life, tracks per image
+Job = tuple[str, str, dict, float, str, float, int]
 
 
 def parse_variant(text: str) -> dict:
@@ -70,7 +72,7 @@ def parse_variant(text: str) -> dict:
 
 def run_one(job: Job) -> float:
     """ATE [m] of one input under one configuration (in a worker process)."""
-    kind, name, overrides, duration, motion, life = job
+    kind, name, overrides, duration, motion, life, per_frame = job
     if kind == "bag":
         with tempfile.TemporaryDirectory() as out:
             result = run_replay(name, out, load_config(None, overrides), stream=None)
@@ -89,7 +91,7 @@ def run_one(job: Job) -> float:
         return float(result.metrics["ate_rmse_m"])
     cfg = Config(overrides)
     if kind == "synthetic":
-        recording = synthetic_recording(cfg, TrackParams(mean_lifetime_frames=life),
+        recording = synthetic_recording(cfg, TrackParams(per_frame, life),
                                         seed=int(name), duration_s=duration,
                                         spec=FLIGHTS[motion])
     else:
@@ -110,6 +112,8 @@ def main() -> int:
                         help="the synthetic flights' motion (default room)")
     parser.add_argument("--track-life", type=float, default=TrackParams.mean_lifetime_frames,
                         help="synthetic tracks' mean life [images] (default 30)")
+    parser.add_argument("--tracks", type=int, default=TrackParams.target_per_frame,
+                        help="synthetic tracks per image (default 120)")
     parser.add_argument("--euroc", nargs="*", default=["V1_02_medium"])
     parser.add_argument("--no-bag", action="store_true", help="skip the bundled bag")
     parser.add_argument("--bag-copies", type=int, default=0,
@@ -123,7 +127,7 @@ def main() -> int:
     inputs += [("euroc", name) for name in args.euroc]
     inputs += [] if args.no_bag else [("bag", str(BUNDLED))]
     inputs += [("bag-copy", str(s)) for s in range(1, args.bag_copies + 1)]
-    jobs = [(kind, name, variant, args.duration, args.flight, args.track_life)
+    jobs = [(kind, name, variant, args.duration, args.flight, args.track_life, args.tracks)
             for variant in variants for kind, name in inputs]
     with ProcessPoolExecutor(args.workers) as pool:
         results = list(pool.map(run_one, jobs))
