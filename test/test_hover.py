@@ -1,7 +1,8 @@
 """A hover: the rig moves a few centimetres a second, and the front-end's tracks end
 after a second or two, before they span a degree of parallax inside the fixed-lag
-window. A starved window takes the tracks with the most parallax down to
-``tracks.starved_min_parallax_deg``, so the state is not left to the IMU alone."""
+window (or, with few tracks, at all). A starved graph takes the tracks with the most
+parallax down to ``tracks.starved_min_parallax_deg``, so the state is not left to the
+IMU alone."""
 import numpy as np
 import pytest
 
@@ -54,11 +55,24 @@ def test_without_the_lower_parallax_the_hover_drifts_on_the_imu(hover):
             > 1.2 * ate(trajectory_of(with_rule), hover.groundtruth).rmse_m)
 
 
-def test_isam2_keeps_the_usual_parallax(hover):
-    """iSAM2 holds every keyframe of a track, so its tracks reach the usual parallax."""
-    estimator, outputs = run(hover, backend="isam2")
-    assert estimator.stats.tracks_low_parallax == 0
-    assert ate(trajectory_of(outputs), hover.groundtruth).rmse_m < 0.25
+@pytest.fixture(scope="module")
+def sparse_hover():
+    # a sparse front-end: 20 tracks per image
+    return synthetic_recording(Config(), TrackParams(target_per_frame=20), seed=4,
+                               duration_s=30.0, spec=flight(speed_scale=0.05, rotation_scale=0.1))
+
+
+def test_isam2_takes_lower_parallax_when_starved_too(sparse_hover):
+    """iSAM2 keeps every keyframe of a track, but 20 tracks of 1.5 s in a hover still
+    rarely reach a degree: without the rule the state is left to the IMU for most of
+    the run and ends metres off."""
+    estimator, outputs = run(sparse_hover, backend="isam2")
+    assert estimator.stats.tracks_low_parallax > 0
+    assert not any(o.state == TrackingState.LOST for o in outputs)
+    assert ate(trajectory_of(outputs), sparse_hover.groundtruth).rmse_m < 0.25
+    estimator, outputs = run(sparse_hover, backend="isam2", **{"tracks.starved_below": 0})
+    assert sum(o.state == TrackingState.LOST for o in outputs) > 20
+    assert ate(trajectory_of(outputs), sparse_hover.groundtruth).rmse_m > 2.0
 
 
 def test_a_starved_parallax_above_the_usual_one_is_refused():

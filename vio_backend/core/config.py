@@ -196,12 +196,12 @@ PARAMETERS: tuple[ParamSpec, ...] = (
        min=2, max=100),
     _p("tracks.min_parallax_deg", 1.0, "Rotation-compensated parallax a track needs to join the "
        "graph [deg]: low-parallax factors linearize badly.", min=0.0, max=90.0),
-    _p("tracks.starved_below", 3, "In a fixed-lag window, with fewer live tracks than this "
-       "in the graph and the rig not at rest (a hover), the candidates with the most parallax "
+    _p("tracks.starved_below", 3, "With fewer live tracks than this in the graph and the "
+       "rig not at rest (a hover), the candidates with the most parallax "
        "join down to tracks.starved_min_parallax_deg, as many as are missing (0: never).",
        min=0, max=2000),
     _p("tracks.starved_min_parallax_deg", 0.25, "The parallax a track needs to join a starved "
-       "window (tracks.starved_below) [deg].", min=0.0, max=90.0),
+       "graph (tracks.starved_below) [deg].", min=0.0, max=90.0),
     _p("tracks.min_range_m", 0.3, "A triangulated point closer than this to a camera is "
        "refused [m].", min=0.0),
     _p("tracks.max_observations", 30, "A track keeps its observations of at most this many "

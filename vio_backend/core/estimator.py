@@ -438,7 +438,7 @@ class Estimator:
         # across a gap the prediction is too uncertain to gate new observations with
         ended = self.vision.observe(k, frame, pose=None if bridged else pose_k)
         stamps = self._stamps(k, frame.t_ns)
-        # a starved window may take tracks of lower parallax (see TrackFactors), though not
+        # a starved graph may take tracks of lower parallax (see TrackFactors), though not
         # at rest, where parallax is noise, nor before vision first held the state: the
         # first tracks after a start at rest set the structure the later ones build on
         lower_parallax = not at_rest and self._last_vision_ns is not None

@@ -206,7 +206,7 @@ class TrackFactors:
         told the factor's new keys. Otherwise, and for a track that lost an observation (an
         outlier, or the oldest beyond ``tracks.max_observations``), the factor is rebuilt
         and the old one goes by slot in the same update. Other tracks join once
-        ``_ready_to_join`` (with a lower parallax when a fixed-lag window starves and
+        ``_ready_to_join`` (with a lower parallax when the graph starves and
         ``lower_parallax`` allows it, see there). In a fixed-lag window with the
         'landmark' edge policy, a smart track about to lose its oldest keyframe to
         marginalization becomes an explicit landmark first (see ``_to_landmark``); a
@@ -239,7 +239,7 @@ class TrackFactors:
                                         or track.is_stereo()):
                     candidates.append(track)
         live = None
-        if in_window is not None and lower_parallax:
+        if lower_parallax:
             live = sum(1 for t in self.tracks.tracks.values()
                        if t.in_graph or t.landmark is not None)
         joining = self._ready_to_join(backend, candidates, k, predicted, live)
@@ -401,13 +401,13 @@ class TrackFactors:
         triangulation with every observation inside the gate (else the worst one is
         dropped and the track waits), and enough parallax.
 
-        ``live``: the live tracks already in a fixed-lag window (None: no lower parallax).
-        A window holds only its last seconds of a track, so in a hover, whose tracks end
-        before they span a degree, none joins and the state drifts on the IMU alone for
-        seconds (up to 4 m ATE in 30 s). Below ``tracks.starved_below`` live tracks, the
-        candidates with the most parallax down to ``tracks.starved_min_parallax_deg``
-        join, as many as the shortfall. iSAM2 keeps every keyframe of a track, so its
-        tracks reach the full parallax."""
+        ``live``: the live tracks already in the graph (None: no lower parallax). In a
+        hover a front-end's tracks end before they span a degree (a fixed-lag window holds
+        only its last seconds of one), so none joins and the state drifts on the IMU alone
+        for seconds (up to 4 m ATE in 30 s with 120 tracks per image, and up to 11 m with
+        iSAM2 and 20). Below ``tracks.starved_below`` live tracks, the candidates with
+        the most parallax down to ``tracks.starved_min_parallax_deg`` join, as many as the
+        shortfall."""
         if not candidates:
             return set()
         estimate = backend.estimate
