@@ -122,6 +122,7 @@ vio_backend:
       min_parallax_deg: 1.0
       starved_below: 3
       starved_min_parallax_deg: 0.25
+      starved_wait_s: 3.0
       min_range_m: 0.3
       max_observations: 30
       outlier_gate_sigma: 4.0

@@ -75,6 +75,20 @@ def test_isam2_takes_lower_parallax_when_starved_too(sparse_hover):
     assert ate(trajectory_of(outputs), sparse_hover.groundtruth).rmse_m > 2.0
 
 
+def test_a_sparse_hover_takes_lower_parallax_after_a_while_without_vision(sparse_hover):
+    """No track reaches a degree after the rest start, so vision never holds the state,
+    and the rule, which waits for that, would never apply: it applies after
+    ``tracks.starved_wait_s`` in motion."""
+    estimator, outputs = run(sparse_hover, backend="fixed_lag")
+    assert estimator.stats.tracks_low_parallax > 0
+    assert sum(o.state == TrackingState.TRACKING for o in outputs) > 0.7 * len(outputs)
+    assert ate(trajectory_of(outputs), sparse_hover.groundtruth).rmse_m < 0.25
+    estimator, outputs = run(sparse_hover, backend="fixed_lag",
+                             **{"tracks.starved_wait_s": 3600.0})
+    assert sum(o.state == TrackingState.INITIALIZING for o in outputs) > 0.7 * len(outputs)
+    assert ate(trajectory_of(outputs), sparse_hover.groundtruth).rmse_m > 1.0
+
+
 def test_a_starved_parallax_above_the_usual_one_is_refused():
     with pytest.raises(ConfigError, match=r"'tracks.starved_min_parallax_deg': must not exceed "
                                           r"tracks.min_parallax_deg \(1.0\)"):

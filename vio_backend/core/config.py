@@ -202,6 +202,10 @@ PARAMETERS: tuple[ParamSpec, ...] = (
        min=0, max=2000),
     _p("tracks.starved_min_parallax_deg", 0.25, "The parallax a track needs to join a starved "
        "graph (tracks.starved_below) [deg].", min=0.0, max=90.0),
+    _p("tracks.starved_wait_s", 3.0, "Until vision first held the state after a start, a "
+       "starved graph takes lower parallax only after this long in motion: the first tracks "
+       "after a rest set the structure the later ones build on, but a sparse front-end's "
+       "hover may never reach tracks.min_parallax_deg [s].", min=0.0, max=3600.0),
     _p("tracks.min_range_m", 0.3, "A triangulated point closer than this to a camera is "
        "refused [m].", min=0.0),
     _p("tracks.max_observations", 30, "A track keeps its observations of at most this many "

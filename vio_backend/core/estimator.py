@@ -139,6 +139,9 @@ class Estimator:
         # keyframes at rest whose zero-velocity update waits for the rest to hold on
         self._rest_unconfirmed: list[tuple[int, int]] = []
         self._zupt_confirm_ns = int(cfg["zupt.confirm_s"] * 1e9)
+        # since when the running graph's rig has been in motion (None: not yet)
+        self._moving_since_ns: int | None = None
+        self._starved_wait_ns = int(cfg["tracks.starved_wait_s"] * 1e9)
         # while waiting: the recent frames a start in motion is tried on, when it may be
         # tried next, when the wait began and how many tries it took
         self._init_frames: deque[FeatureFrame] = deque()
@@ -381,6 +384,7 @@ class Estimator:
         k = self._next_index
         self._next_index += 1
         self._rest_unconfirmed.clear()
+        self._moving_since_ns = None
         factors = gtsam.NonlinearFactorGraph()
         factors.add(gtsam.PriorFactorPose3(X(k), state.pose,
                                            gtsam.noiseModel.Gaussian.Covariance(state.pose_cov)))
@@ -439,9 +443,14 @@ class Estimator:
         ended = self.vision.observe(k, frame, pose=None if bridged else pose_k)
         stamps = self._stamps(k, frame.t_ns)
         # a starved graph may take tracks of lower parallax (see TrackFactors), though not
-        # at rest, where parallax is noise, nor before vision first held the state: the
-        # first tracks after a start at rest set the structure the later ones build on
-        lower_parallax = not at_rest and self._last_vision_ns is not None
+        # at rest, where parallax is noise, nor before vision first held the state unless
+        # the rig has moved tracks.starved_wait_s without: the first tracks after a start
+        # at rest set the structure the later ones build on
+        if not at_rest and self._moving_since_ns is None:
+            self._moving_since_ns = frame.t_ns
+        lower_parallax = not at_rest and (
+            self._last_vision_ns is not None
+            or frame.t_ns - self._moving_since_ns > self._starved_wait_ns)
         changes = self.vision.changes(self._backend, k, frame.t_ns, ended, pose_k,
                                       factors, values, stamps, lower_parallax)
 
