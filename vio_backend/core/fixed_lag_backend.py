@@ -287,7 +287,7 @@ class FixedLagBackend:
             return linear.eliminateMultifrontal(
                 gtsam.Ordering.ColamdConstrainedLastGaussianFactorGraph(linear, newest))
         except RuntimeError as exc:
-            if "Indeterminate linear system" not in str(exc):
+            if not _indeterminate(exc):
                 raise
         self.regularized += 1
         damped = _damped(linear, self._theta, REGULARIZATION, self._delta)
@@ -341,7 +341,7 @@ class FixedLagBackend:
         except RuntimeError as exc:
             # a leaving landmark without depth: the pull keeps its depth where it is and
             # passes on a little less than all of what the rest of it tells the window
-            if "Indeterminate linear system" not in str(exc):
+            if not _indeterminate(exc):
                 raise
             self.regularized += 1
             gaussians, separator = schur_prior(sources, self._theta, keys, REGULARIZATION)
@@ -408,6 +408,11 @@ def _solve(linear: gtsam.GaussianFactorGraph, theta: gtsam.Values, lam: float,
     if lam == 0.0:
         return linear.optimize()
     return _damped(linear, theta, lam, targets).optimize()
+
+
+def _indeterminate(exc: RuntimeError) -> bool:
+    """GTSAM's bare RuntimeError for a system Cholesky cannot factor (not positive definite)."""
+    return "Indeterminate linear system" in str(exc)
 
 
 def _damped(linear: gtsam.GaussianFactorGraph, theta: gtsam.Values, lam: float,
