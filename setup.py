@@ -24,6 +24,7 @@ setup(
         "evo>=1.28",
         "matplotlib>=3.6",
         "pyyaml>=6.0",
+        "scipy>=1.10",
     ],
     extras_require={"test": ["pytest>=7.4"]},
     tests_require=["pytest"],

@@ -3,6 +3,7 @@
     python benchmarks/accuracy.py [-o KEY=VALUE ...] ... [--seeds 6] [--first-seed 1]
                                   [--duration 30] [--flight room|hover|slow|corridor]
                                   [--track-life 30] [--tracks 120] [--euroc V1_02_medium ...]
+                                  [--euroc-motion ALL]
                                   [--bag-copies 8] [--workers 2] [--json out.json]
 
 Each ``-o`` group is one variant (``-o fixed_lag.max_landmarks=30 -o backend=isam2`` is two
@@ -13,6 +14,8 @@ inputs as the default configuration:
   flight, a corridor at constant speed), with ``--tracks`` tracks per image of
   ``--track-life`` images' mean life,
 - real-IMU EuRoC sequences from shared/data with synthesized tracks (``--euroc``),
+- EuRoC flights flown again from their ground truth's fitted motion, with a synthesized IMU
+  and tracks (``--euroc-motion``; eight of the eleven have no IMU of their own),
 - the bundled bag, and with ``--bag-copies N`` N copies of it, copy s with a few IMU
   samples set to NaN after 22 s, placed by seed s: the bag's own run-to-run spread (the
   estimator's discrete decisions move its ATE by several percent on such a change).
@@ -47,6 +50,9 @@ from vio_backend.sim.trajectory import MotionSpec, flight
 REPO = Path(__file__).resolve().parents[1]
 BUNDLED = REPO / "bags" / "mh01_features"
 EUROC = REPO.parent / "shared" / "data" / "euroc"
+EUROC_SEQUENCES = ["MH_01_easy", "MH_02_easy", "MH_03_medium", "MH_04_difficult",
+                   "MH_05_difficult", "V1_01_easy", "V1_02_medium", "V1_03_difficult",
+                   "V2_01_easy", "V2_02_medium", "V2_03_difficult"]
 # the synthetic flights, as `vio-backend simulate --synthetic` makes them with
 # --speed-scale, --rotation-scale and --corridor (README, "Low excitation")
 FLIGHTS: dict[str, MotionSpec] = {
@@ -94,8 +100,9 @@ def run_one(job: Job) -> float:
         recording = synthetic_recording(cfg, TrackParams(per_frame, life),
                                         seed=int(name), duration_s=duration,
                                         spec=FLIGHTS[motion])
-    else:
-        recording = euroc_recording(EUROC / name, cfg, TrackParams(), seed=1)
+    else:  # "euroc": its real IMU; "euroc-motion": an IMU synthesized from its motion
+        recording = euroc_recording(EUROC / name, cfg, TrackParams(), seed=1,
+                                    imu_from_groundtruth=kind == "euroc-motion")
     outputs = feed.run(Estimator(cfg), recording)
     return ate(trajectory_of(outputs), recording.groundtruth).rmse_m
 
@@ -115,6 +122,9 @@ def main() -> int:
     parser.add_argument("--tracks", type=int, default=TrackParams.target_per_frame,
                         help="synthetic tracks per image (default 120)")
     parser.add_argument("--euroc", nargs="*", default=["V1_02_medium"])
+    parser.add_argument("--euroc-motion", nargs="*", default=[],
+                        help="EuRoC sequences flown again: their ground truth's motion, with "
+                             "a synthesized IMU (ALL: the eleven)")
     parser.add_argument("--no-bag", action="store_true", help="skip the bundled bag")
     parser.add_argument("--bag-copies", type=int, default=0,
                         help="also this many seeded near-copies of the bundled bag")
@@ -125,6 +135,8 @@ def main() -> int:
     inputs = [("synthetic", str(s))
               for s in range(args.first_seed, args.first_seed + args.seeds)]
     inputs += [("euroc", name) for name in args.euroc]
+    motion = EUROC_SEQUENCES if args.euroc_motion == ["ALL"] else args.euroc_motion
+    inputs += [("euroc-motion", name) for name in motion]
     inputs += [] if args.no_bag else [("bag", str(BUNDLED))]
     inputs += [("bag-copy", str(s)) for s in range(1, args.bag_copies + 1)]
     jobs = [(kind, name, variant, args.duration, args.flight, args.track_life, args.tracks)
@@ -133,7 +145,8 @@ def main() -> int:
         results = list(pool.map(run_one, jobs))
     table = [results[i * len(inputs):(i + 1) * len(inputs)] for i in range(len(variants))]
     labels = ["default"] + args.variants
-    names = [{"bag": "bundled bag", "bag-copy": f"bag copy {name}"}.get(kind, name)
+    names = [{"bag": "bundled bag", "bag-copy": f"bag copy {name}",
+              "euroc-motion": f"{name} (fitted motion)"}.get(kind, name)
              for kind, name in inputs]
     print("| variant | " + " | ".join(f"{'seed ' if k == 'synthetic' else ''}{n}"
                                       for (k, _), n in zip(inputs, names))

@@ -39,6 +39,7 @@ from ..io.groundtruth import Trajectory
 from .features import StereoParams, SyntheticFrame, TrackParams, add_cam1, synthesize_tracks
 from .imu import DEFAULT_ACC_BIAS, DEFAULT_GYRO_BIAS, ImuNoise, synthesize_imu
 from .landmarks import corridor_landmarks, room_landmarks, surrounding_landmarks
+from .recorded_motion import RecordedMotion
 from .trajectory import NS_PER_S, MotionSpec, SyntheticTrajectory, regular_stamps
 
 CAMERA_RATE_HZ = 20.0
@@ -110,16 +111,26 @@ def _with_cam1(frames: list[SyntheticFrame], landmarks: np.ndarray, R_WB: np.nda
 def euroc_recording(folder: str | Path, cfg: Any, params: TrackParams, seed: int,
                     start_offset_s: float = 0.0, duration_s: float | None = None,
                     landmark_density_per_m2: float = 6.0, *,
-                    stereo: StereoParams | None = None) -> Recording:
+                    stereo: StereoParams | None = None,
+                    imu_from_groundtruth: bool = False) -> Recording:
     """Real IMU and ground truth of an EuRoC sequence, with synthesized tracks.
 
     The segment starts ``start_offset_s`` after the first ground-truth pose and lasts
     ``duration_s`` (default: to the end), cut to the span where both IMU and ground truth
     exist. Image stamps come from cam0/data.csv, or a 20 Hz grid without it. With
     ``stereo``, cam1 (the configuration's ``camera1.*``) sees the same landmarks.
+    ``imu_from_groundtruth``: the recorded flight's motion, fitted (``RecordedMotion``),
+    with an IMU synthesized from it as for a synthetic flight (noise and biases as
+    ``synthetic_recording``'s), for sequences that come without imu0 data.
     """
-    t_imu, gyro, acc = euroc.read_imu(folder)
     gt = euroc.read_groundtruth(folder)
+    if imu_from_groundtruth:
+        gt, t_imu, gyro, acc = _imu_from_motion(gt, cfg, seed)
+    else:
+        if not (euroc.mav0(folder) / "imu0" / "data.csv").is_file():
+            raise ValueError(f"{folder}: no imu0/data.csv (ground truth only); synthesize the "
+                             f"IMU from the recorded motion instead (--imu-from-groundtruth)")
+        t_imu, gyro, acc = euroc.read_imu(folder)
     lo, hi = max(t_imu[0], gt.t_ns[0]), min(t_imu[-1], gt.t_ns[-1])
     if lo >= hi:
         raise ValueError(f"{folder}: IMU and ground truth do not overlap in time")
@@ -146,6 +157,22 @@ def euroc_recording(folder: str | Path, cfg: Any, params: TrackParams, seed: int
                         rng_stereo)
     return Recording(t_imu[keep], gyro[keep], acc[keep], segment, frames, landmarks,
                      stereo is not None)
+
+
+def _imu_from_motion(gt: Trajectory, cfg: Any, seed: int
+                     ) -> tuple[Trajectory, np.ndarray, np.ndarray, np.ndarray]:
+    """The fitted motion of ``gt`` as ground truth at the IMU rate (with velocity and the
+    true biases), and the IMU synthesized from it: stamps, gyro, acc."""
+    motion = RecordedMotion.fit(gt)
+    _, _, rng_imu, _ = _streams(seed)
+    imu = synthesize_imu(motion, regular_stamps(motion.t0_ns, motion.t_end_ns,
+                                                cfg["imu.rate_hz"]),
+                         ImuNoise.from_config(cfg), rng_imu, DEFAULT_GYRO_BIAS,
+                         DEFAULT_ACC_BIAS, cfg["imu.gravity"])
+    fitted = motion.poses(imu.t_ns)
+    truth = Trajectory(imu.t_ns, fitted.positions, fitted.quats_xyzw, fitted.velocities,
+                       imu.bias_gyro, imu.bias_acc)
+    return truth, imu.t_ns, imu.gyro, imu.acc
 
 
 def synthetic_recording(cfg: Any, params: TrackParams, seed: int, duration_s: float = 60.0,

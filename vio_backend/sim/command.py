@@ -82,6 +82,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help=f"with --stereo: fraction of the features visible in cam1 whose "
                              f"left-right match fails in an image (no cam1 row; default "
                              f"{DEFAULT_UNMATCHED:g})")
+    parser.add_argument("--imu-from-groundtruth", action="store_true",
+                        help="EuRoC: synthesize the IMU (noise and biases as --synthetic) "
+                             "from the recorded flight's motion, fitted to its ground truth, "
+                             "instead of reading imu0 (for sequences that have none)")
     parser.add_argument("--imu-noise", action=argparse.BooleanOptionalAction, default=True,
                         help="synthetic: IMU white noise and bias random walk (default on)")
     parser.add_argument("--gyro-bias", type=float, nargs=3, default=DEFAULT_GYRO_BIAS,
@@ -140,7 +144,10 @@ def _record(args: argparse.Namespace, cfg: object, params: TrackParams,
             stereo: StereoParams | None) -> Recording:
     if args.euroc is not None:
         return euroc_recording(args.euroc, cfg, params, args.seed, args.start_offset,
-                               args.duration, stereo=stereo)
+                               args.duration, stereo=stereo,
+                               imu_from_groundtruth=args.imu_from_groundtruth)
+    if args.imu_from_groundtruth:
+        raise ValueError("--imu-from-groundtruth needs --euroc")
     if args.moving_start and args.static_start != MotionSpec().static_s:
         raise ValueError("--moving-start and --static-start exclude each other")
     if args.speed_scale <= 0 or args.rotation_scale < 0:

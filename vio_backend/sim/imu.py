@@ -9,15 +9,22 @@ be judged against it.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any, Iterator
+from typing import Any, Iterator, Protocol
 
 import numpy as np
 
 from ..core.types import ImuSample
-from .trajectory import NS_PER_S, SyntheticTrajectory
+from .trajectory import NS_PER_S, KinematicState
 
 DEFAULT_GYRO_BIAS = (0.01, -0.02, 0.015)
 DEFAULT_ACC_BIAS = (0.05, -0.03, 0.04)
+
+
+class Motion(Protocol):
+    """What the IMU is synthesized from: a synthetic trajectory, or a recorded one fitted
+    (``recorded_motion.RecordedMotion``)."""
+
+    def at(self, t_ns: np.ndarray) -> KinematicState: ...
 
 
 @dataclass(frozen=True)
@@ -65,7 +72,7 @@ def _random_walk(start: np.ndarray, sigma_steps: np.ndarray,
     return start + np.vstack([np.zeros((1, 3)), np.cumsum(steps, axis=0)])
 
 
-def synthesize_imu(trajectory: SyntheticTrajectory, t_ns: np.ndarray, noise: ImuNoise,
+def synthesize_imu(trajectory: Motion, t_ns: np.ndarray, noise: ImuNoise,
                    rng: np.random.Generator, gyro_bias: np.ndarray = DEFAULT_GYRO_BIAS,
                    acc_bias: np.ndarray = DEFAULT_ACC_BIAS, gravity: float = 9.81) -> ImuSeries:
     """IMU samples at ``t_ns`` (sorted, at least two). Deterministic given ``rng``'s seed."""
