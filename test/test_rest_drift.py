@@ -12,6 +12,7 @@ import pytest
 
 from vio_backend.core.config import load_config
 from vio_backend.core.estimator import Estimator, KeyframeOutput
+from vio_backend.core.types import TrackingState
 from vio_backend.sim import feed
 from vio_backend.sim.bag_maker import synthetic_recording
 from vio_backend.sim.features import TrackParams
@@ -50,3 +51,30 @@ def test_zero_velocity_updates_hold_the_position_over_a_long_rest(recording):
           f"zero-velocity updates, {without * 100:.2f} cm without")
     assert with_zupt < 0.05
     assert without > with_zupt
+
+
+def _run_until(estimator: Estimator, recording, t_ns: int) -> list[KeyframeOutput]:
+    outputs: list[KeyframeOutput] = []
+    for event in feed.events(recording):
+        if event.t_ns > t_ns:
+            break
+        outputs += (estimator.add_imu(event) if hasattr(event, "gyro")
+                    else estimator.add_features(event))
+    return outputs
+
+
+def test_a_rig_standing_still_is_tracking_not_lost(recording):
+    """Once the window has moved past the motion, no track has the parallax to join, but
+    the zero-velocity updates hold the state: it stays TRACKING, and says why (it used to
+    turn LOST a second after the last track left: an error in the node's diagnostics for
+    a robot standing still)."""
+    t0 = recording.imu_t_ns[0]
+    settled = t0 + int((REST_START_S + 5.0) * NS_PER_S)  # the window has left the motion
+    end = t0 + int((REST_START_S + REST_S) * NS_PER_S)
+    estimator = Estimator(load_config(None))
+    outputs = _run_until(estimator, recording, end - NS_PER_S)
+    resting = [o for o in outputs if o.estimate.t_ns >= settled]
+    assert len(resting) > 20
+    assert {o.state for o in resting} == {TrackingState.TRACKING}
+    assert estimator.stats.tracks_in_graph == 0  # vision holds nothing now
+    assert estimator.reason == "at rest: zero-velocity updates"

@@ -134,6 +134,7 @@ class Estimator:
         self._history: deque[_Last] = deque(maxlen=64)  # recent states: divergence recovery
         self._recovered_at = -1
         self._last_vision_ns: int | None = None
+        self._last_rest_ns: int | None = None  # when a zero-velocity update last landed
         self._next_index = 0
         self._rest_window_ns = int(cfg["init.rest_window_s"] * 1e9)
         # keyframes at rest whose zero-velocity update waits for the rest to hold on
@@ -193,6 +194,7 @@ class Estimator:
         self._previous = None
         self._history.clear()
         self._last_vision_ns = None
+        self._last_rest_ns = None
         self.state = TrackingState.WAITING_FOR_REST
         self.reason = reason
 
@@ -385,6 +387,7 @@ class Estimator:
         self._next_index += 1
         self._rest_unconfirmed.clear()
         self._moving_since_ns = None
+        self._last_rest_ns = None
         factors = gtsam.NonlinearFactorGraph()
         factors.add(gtsam.PriorFactorPose3(X(k), state.pose,
                                            gtsam.noiseModel.Gaussian.Covariance(state.pose_cov)))
@@ -437,6 +440,7 @@ class Estimator:
         at_rest = self._at_rest(last.t_ns, frame.t_ns, decision)
         for j in self._confirmed_rest(k, frame.t_ns, at_rest):
             self._add_zero_motion(factors, j)
+            self._last_rest_ns = frame.t_ns
 
         first_smart = factors.size()
         # across a gap the prediction is too uncertain to gate new observations with
@@ -584,18 +588,25 @@ class Estimator:
                               self.stats.tracks_in_graph, features, reason, self.state)
 
     def _update_state(self, k: int, t_ns: int) -> None:
-        """TRACKING while vision constrains the newest state; LOST after a second without."""
+        """TRACKING while vision or a confirmed rest constrains the newest state; LOST after
+        a second without either. A rig that stops after moving has no track with parallax
+        once its window has moved on, but its zero-velocity updates hold it as well as
+        vision would: a robot standing still is not lost (on MH_01 that was 20 s of LOST,
+        an error in the diagnostics, for a drone on the floor)."""
         if self.stats.tracks_in_graph > 0:
             self._last_vision_ns = t_ns
         if self.state == TrackingState.RECOVERING and k - self._recovered_at < RECOVERY_KEYFRAMES:
             return
+        resting = self._last_rest_ns is not None and t_ns - self._last_rest_ns <= LOST_AFTER_NS
         if self._last_vision_ns is None:
             self.state, self.reason = (TrackingState.INITIALIZING,
                                        "waiting for tracks with enough parallax")
-        elif t_ns - self._last_vision_ns > LOST_AFTER_NS:
-            self.state, self.reason = TrackingState.LOST, "no usable tracks: IMU only"
-        else:
+        elif t_ns - self._last_vision_ns <= LOST_AFTER_NS:
             self.state, self.reason = TrackingState.TRACKING, "tracking"
+        elif resting:
+            self.state, self.reason = TrackingState.TRACKING, "at rest: zero-velocity updates"
+        else:
+            self.state, self.reason = TrackingState.LOST, "no usable tracks: IMU only"
 
     def nav_estimate(self) -> NavEstimate:
         """The newest keyframe's state in the core's conventions (see NavEstimate)."""
