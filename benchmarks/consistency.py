@@ -1,9 +1,11 @@
 """Consistency and gauge behaviour per backend, over seeded synthetic runs with known truth.
 
     python benchmarks/consistency.py [--seeds 10] [--duration 30] [--json out.json]
+    python benchmarks/consistency.py --euroc-motion V1_03_difficult V2_03_difficult ...
 
 For each configuration (isam2; fixed_lag with the FEJ prior; fixed_lag with the
-relinearized-prior ablation) it runs the same seeded synthetic recordings and reports:
+relinearized-prior ablation) it runs the same seeded synthetic recordings (or EuRoC
+flights flown from their fitted motion, ``--euroc-motion``) and reports:
 - mean NEES of the published keyframe pose (6-DoF, position, orientation), against the
   two-sided 95 % band of a consistent estimator's mean over that many runs;
 - the published yaw standard deviation at the start, its minimum and at the end (yaw is
@@ -30,9 +32,10 @@ from vio_backend.eval.metrics import ate, chi2_band
 from vio_backend.eval.plots import plot_errors_with_bounds
 from vio_backend.replay import trajectory_of
 from vio_backend.sim import feed
-from vio_backend.sim.bag_maker import synthetic_recording
+from vio_backend.sim.bag_maker import euroc_recording, synthetic_recording
 from vio_backend.sim.features import TrackParams
 
+EUROC = Path(__file__).resolve().parents[2] / "shared" / "data" / "euroc"
 CONFIGS = {
     "isam2": {"backend": "isam2"},
     "fixed_lag (FEJ, all states: the default)": {"backend": "fixed_lag"},
@@ -42,9 +45,15 @@ CONFIGS = {
 }
 
 
-def run_one(overrides: dict, seed: int, duration: float) -> dict:
+def run_one(overrides: dict, source: int | str, duration: float) -> dict:
+    """One run: a synthetic flight of seed ``source``, or the EuRoC sequence of that name
+    flown from its ground truth's fitted motion (whole, seed 1)."""
     cfg = Config(overrides)
-    recording = synthetic_recording(cfg, TrackParams(), seed=seed, duration_s=duration)
+    if isinstance(source, str):
+        recording = euroc_recording(EUROC / source, cfg, TrackParams(), seed=1,
+                                    imu_from_groundtruth=True)
+    else:
+        recording = synthetic_recording(cfg, TrackParams(), seed=source, duration_s=duration)
     start = time.perf_counter()
     outputs = feed.run(Estimator(cfg), recording)
     wall = time.perf_counter() - start
@@ -67,13 +76,19 @@ def main() -> int:
     parser.add_argument("--plot-dir", help="write one error-vs-3-sigma plot per backend here")
     parser.add_argument("--only", action="append", choices=list(CONFIGS),
                         help="run only this configuration (repeatable)")
+    parser.add_argument("--euroc-motion", nargs="+", metavar="SEQUENCE",
+                        help="instead of synthetic flights: these EuRoC sequences (shared/data), "
+                             "flown from their ground truth's fitted motion with a "
+                             "synthesized IMU, each whole")
     args = parser.parse_args()
-    seeds = [100 + i for i in range(args.seeds)]
+    seeds = args.euroc_motion or [100 + i for i in range(args.seeds)]
+    args.seeds = len(seeds)
     band6 = chi2_band(6, args.seeds)
     band3 = chi2_band(3, args.seeds)
     report = {"seeds": seeds, "duration_s": args.duration, "band_pose": band6,
               "band_3dof": band3, "backends": {}}
-    print(f"{args.seeds} runs of {args.duration:.0f} s; 95 % band of the mean NEES: "
+    what = "EuRoC flights" if args.euroc_motion else f"runs of {args.duration:.0f} s"
+    print(f"{args.seeds} {what}; 95 % band of the mean NEES: "
           f"6-DoF [{band6[0]:.2f}, {band6[1]:.2f}], 3-DoF [{band3[0]:.2f}, {band3[1]:.2f}]")
     print("| backend | pose NEES | position NEES | orientation NEES | in band (6-DoF) | "
           "yaw σ start / min / end [deg] | ATE [m] |")
@@ -84,7 +99,7 @@ def main() -> int:
         runs = []
         for seed in seeds:
             runs.append(run_one(overrides, seed, args.duration))
-            print(f"  {name} seed {seed}: NEES {runs[-1]['pose_nees_mean']:.2f}, "
+            print(f"  {name} {seed}: NEES {runs[-1]['pose_nees_mean']:.2f}, "
                   f"ATE {runs[-1]['ate_rmse_m']:.3f} m", file=sys.stderr)
         if args.plot_dir:
             n = runs[0]["nees"]

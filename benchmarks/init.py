@@ -4,6 +4,7 @@ the path (the moving run's span; the rest's own near-zero error does not flatter
 
     python benchmarks/init.py [--out init.json] [--seeds 1 2] [--duration 20]
     python benchmarks/init.py --cuts MH_01_easy:40 V1_01_easy:15 [--backend isam2]
+    python benchmarks/init.py --cuts V2_03_difficult:30 ... --fitted-motion
     python benchmarks/init.py --stereo ...   (the same flights with stereo tracks)
 
 Each cell is one flight (speed scale, tracks per frame, seed) started in full motion; the
@@ -14,13 +15,16 @@ scoring before both runs were held to one stretch).
 ``--cuts SEQ:S`` instead cuts real-IMU EuRoC sequences (shared/data, synthesized tracks)
 S seconds in, as a bag recorded from the middle of a flight would be: how the cut run
 starts, and its ATE against the whole sequence's run over the same interval, each
-aligned on its own.
+aligned on its own. With ``--fitted-motion`` any of the eleven sequences is flown from
+its ground truth's fitted motion with a synthesized IMU (``simulate
+--imu-from-groundtruth``), and the handover's velocity and tilt errors are known too.
 """
 from __future__ import annotations
 
 import argparse
 import json
 import time
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import replace
 from pathlib import Path
 
@@ -99,12 +103,14 @@ def cell(cfg: Config, speed: float, tracks: int, seed: int, duration: float) -> 
     return row
 
 
-def cut(cfg: Config, sequence: str, offset_s: float) -> dict:
-    """The sequence cut ``offset_s`` in, against the whole sequence's run (seed 1)."""
+def cut(cfg: Config, sequence: str, offset_s: float, fitted: bool = False) -> dict:
+    """The sequence cut ``offset_s`` in, against the whole sequence's run (seed 1);
+    ``fitted``: flown from its ground truth's fitted motion with a synthesized IMU."""
     stereo = StereoParams() if cfg["cameras.count"] > 1 else None
-    whole = euroc_recording(EUROC / sequence, cfg, TrackParams(), 1, stereo=stereo)
+    whole = euroc_recording(EUROC / sequence, cfg, TrackParams(), 1, stereo=stereo,
+                            imu_from_groundtruth=fitted)
     cut_rec = euroc_recording(EUROC / sequence, cfg, TrackParams(), 1, start_offset_s=offset_s,
-                              stereo=stereo)
+                              stereo=stereo, imu_from_groundtruth=fitted)
     whole_outputs = feed.run(Estimator(cfg), whole)
     estimator = Estimator(cfg)
     outputs = feed.run(estimator, cut_rec)
@@ -118,23 +124,34 @@ def cut(cfg: Config, sequence: str, offset_s: float) -> dict:
             "ate_m": ate(trajectory_of(outputs), cut_rec.groundtruth).rmse_m,
             "whole_run_ate_m": ate(trajectory_of(same), whole.groundtruth).rmse_m}
     row["ate_ratio"] = row["ate_m"] / row["whole_run_ate_m"]
+    if cut_rec.groundtruth.velocities is not None:
+        row["velocity_error"], row["gravity_error_deg"] = handover(outputs[0], cut_rec)
     return row
 
 
-def main_cuts(cfg: Config, cuts: list[str], out: Path) -> None:
-    rows = []
-    print("sequence offset | init  t_init | ATE cut, whole run over the same interval, ratio")
-    for spec in cuts:
-        sequence, offset = spec.rsplit(":", 1)
-        row = cut(cfg, sequence, float(offset))
-        rows.append(row)
+def _cut_job(job: tuple[Config, str, bool]) -> dict:
+    cfg, spec, fitted = job
+    sequence, offset = spec.rsplit(":", 1)
+    return cut(cfg, sequence, float(offset), fitted)
+
+
+def main_cuts(cfg: Config, cuts: list[str], out: Path, fitted: bool, workers: int) -> None:
+    print("sequence offset | init  t_init | dv[m/s] tilt[deg] | ATE cut, whole run over the "
+          "same interval, ratio")
+    with ProcessPoolExecutor(workers) as pool:
+        rows = list(pool.map(_cut_job, [(cfg, spec, fitted) for spec in cuts]))
+    for row in rows:
+        sequence, offset = row["sequence"], row["offset_s"]
         if row["init"] is None:
-            print(f"{sequence} {offset} s | none: {row['reason']}")
+            print(f"{sequence} {offset:g} s | none: {row['reason']}")
             continue
-        print(f"{sequence} {offset} s | {row['init']:6s} {row['time_to_init_s']:5.2f} s | "
-              f"{row['ate_m']:.4f} m, {row['whole_run_ate_m']:.4f} m, {row['ate_ratio']:.2f}",
-              flush=True)
-    out.write_text(json.dumps({"backend": cfg["backend"], "cuts": rows}, indent=1))
+        handed = (f"{row['velocity_error']:7.3f} {row['gravity_error_deg']:9.2f}"
+                  if "velocity_error" in row else f"{'-':>7s} {'-':>9s}")
+        print(f"{sequence} {offset:g} s | {row['init']:6s} {row['time_to_init_s']:5.2f} s | "
+              f"{handed} | {row['ate_m']:.4f} m, {row['whole_run_ate_m']:.4f} m, "
+              f"{row['ate_ratio']:.2f}")
+    out.write_text(json.dumps({"backend": cfg["backend"], "fitted_motion": fitted,
+                               "cuts": rows}, indent=1))
 
 
 def main() -> None:
@@ -147,13 +164,17 @@ def main() -> None:
     parser.add_argument("--backend", default="fixed_lag", choices=("isam2", "fixed_lag"))
     parser.add_argument("--cuts", nargs="+", metavar="SEQ:S",
                         help="real-IMU EuRoC sequences cut S s in (see above)")
+    parser.add_argument("--fitted-motion", action="store_true",
+                        help="with --cuts: fly the sequences from their ground truth's fitted "
+                             "motion with a synthesized IMU (any of the eleven)")
+    parser.add_argument("--workers", type=int, default=2, help="with --cuts: processes")
     parser.add_argument("--stereo", action="store_true",
                         help="stereo tracks (cam1 of the default configuration) and a "
                              "stereo configuration")
     args = parser.parse_args()
     cfg = Config({"backend": args.backend, "cameras.count": 2 if args.stereo else 1})
     if args.cuts:
-        main_cuts(cfg, args.cuts, args.out)
+        main_cuts(cfg, args.cuts, args.out, args.fitted_motion, args.workers)
         return
     rows = []
     print("speed tracks seed | init  t_init attempts ms/attempt | scale_sigma dv[m/s] "
