@@ -68,6 +68,20 @@ def test_a_sign_flip_of_the_recorded_quaternion_changes_nothing():
     assert np.abs(fitted.omega_B - exact.omega_B[200:-200]).max() < 0.02
 
 
+def test_a_jump_of_the_recorded_positions_is_not_flown():
+    """A motion-capture glitch: every position from 15 s on is 10 cm off. Fitted as it is,
+    that step would be an acceleration of tens of m/s²; the fit takes it out."""
+    truth, exact = _sampled(SyntheticTrajectory(), 30.0)
+    jumped = truth.positions.copy()
+    jumped[3000:] += [0.1, 0.0, -0.05]
+    motion = RecordedMotion.fit(Trajectory(truth.t_ns, jumped, truth.quats_xyzw))
+    assert motion.stitched == 1
+    fitted = motion.at(truth.t_ns[200:-200])
+    assert np.abs(fitted.a_W - exact.a_W[200:-200]).max() < 0.15
+    assert np.abs(fitted.p_W - exact.p_W[200:-200]).max() < 1e-3
+    assert RecordedMotion.fit(truth).stitched == 0
+
+
 def test_too_short_a_recording_is_refused_with_its_span():
     truth, _ = _sampled(SyntheticTrajectory(), 0.2)
     with pytest.raises(ValueError, match=r"spans 0\.20 s; fitting its motion needs at least"):

@@ -9,12 +9,20 @@ positions and the quaternion are fitted with least-squares quintic B-splines, kn
 truth written beside it both come from it, so they agree exactly, and the flight keeps the
 recording's speeds, turns and pauses up to a few hertz (a MAV's flight; its vibration is
 the IMU noise model's part).
+
+Two things a fit must not turn into motion. Motion-capture positions jump now and then
+(MH_03, MH_04 and MH_05 by 1-13 cm within one 5 ms sample: 63 m/s² once fitted), so a
+step that departs from its neighbours' median velocity by more than
+``MAX_STEP_DEVIATION_MPS`` is replaced by that median and the positions after it are
+shifted with it (``stitched``). And a spline is poorly held at its ends, so the first and
+last ``END_MARGIN_S`` are left out of the span it offers.
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
 
 import numpy as np
+from numpy.lib.stride_tricks import sliding_window_view
 from scipy.interpolate import BSpline, make_lsq_spline
 
 from ..io.groundtruth import Trajectory, quats_to_rotations
@@ -22,18 +30,24 @@ from .trajectory import NS_PER_S, KinematicState
 
 KNOT_SPACING_S = 0.05  # 10 Hz of motion bandwidth: the fastest EuRoC turns, not its jitter
 DEGREE = 5  # continuous jerk: the acceleration, and so the specific force, is smooth
+# a flight changes its velocity by 2 m/s within a 5 ms sample only at 400 m/s²: a jump
+MAX_STEP_DEVIATION_MPS = 2.0
+MEDIAN_STEPS = 11  # the neighbours a step is compared with (55 ms at 200 Hz)
+END_MARGIN_S = 0.5  # ten knot intervals at each end, where the fit is held by one side only
 
 
 @dataclass(frozen=True)
 class RecordedMotion:
-    """Position and (unnormalized) quaternion splines over seconds since ``t0_ns``; a
+    """Position and (unnormalized) quaternion splines over seconds since ``fit_t0_ns``; a
     :class:`~vio_backend.sim.trajectory.SyntheticTrajectory` stand-in for
     ``synthesize_imu`` (it has the same ``at``)."""
 
     position: BSpline  # (3,) per time: p_W
     quaternion: BSpline  # (4,) per time: x, y, z, w of R_WB, not of unit norm
-    t0_ns: int
+    fit_t0_ns: int  # the spline's time origin: its first ground-truth pose
+    t0_ns: int  # the span offered, END_MARGIN_S inside the fitted one
     t_end_ns: int
+    stitched: int = 0  # position jumps taken out before the fit
 
     @classmethod
     def fit(cls, truth: Trajectory, knot_spacing_s: float = KNOT_SPACING_S) -> "RecordedMotion":
@@ -45,24 +59,28 @@ class RecordedMotion:
             raise ValueError("ground-truth stamps must be strictly increasing, at least two")
         t = (t_ns - t_ns[0]).astype(float) / NS_PER_S
         intervals = int(np.floor(t[-1] / knot_spacing_s))
-        if intervals < DEGREE + 1:
+        shortest = max(DEGREE + 1, 2 * END_MARGIN_S / knot_spacing_s + 2) * knot_spacing_s
+        if t[-1] < shortest:
             raise ValueError(f"ground truth spans {t[-1]:.2f} s; fitting its motion needs "
-                             f"at least {(DEGREE + 1) * knot_spacing_s:.2f} s")
+                             f"at least {shortest:.2f} s")
         interior = np.linspace(0.0, t[-1], intervals + 1)[1:-1]
         if len(t) < 2 * (intervals + DEGREE):
             raise ValueError(f"{len(t)} ground-truth poses over {t[-1]:.1f} s are too few "
                              f"for knots every {knot_spacing_s} s")
         knots = np.r_[np.zeros(DEGREE + 1), interior, np.full(DEGREE + 1, t[-1])]
         q = _continuous(np.asarray(truth.quats_xyzw, dtype=float))
-        return cls(make_lsq_spline(t, np.asarray(truth.positions, dtype=float), knots, DEGREE),
-                   make_lsq_spline(t, q, knots, DEGREE), int(t_ns[0]), int(t_ns[-1]))
+        positions, stitched = _without_jumps(t, np.asarray(truth.positions, dtype=float))
+        margin = round(END_MARGIN_S * NS_PER_S)
+        return cls(make_lsq_spline(t, positions, knots, DEGREE),
+                   make_lsq_spline(t, q, knots, DEGREE), int(t_ns[0]),
+                   int(t_ns[0]) + margin, int(t_ns[-1]) - margin, stitched)
 
     def at(self, t_ns: np.ndarray) -> KinematicState:
         """The state at integer-nanosecond stamps inside the fitted span."""
         t_ns = np.asarray(t_ns, dtype=np.int64).ravel()
         if len(t_ns) and (t_ns.min() < self.t0_ns or t_ns.max() > self.t_end_ns):
             raise ValueError("stamps outside the span of the fitted ground truth")
-        t = (t_ns - self.t0_ns).astype(float) / NS_PER_S
+        t = (t_ns - self.fit_t0_ns).astype(float) / NS_PER_S
         s, ds = self.quaternion(t), self.quaternion(t, 1)
         norm = np.linalg.norm(s, axis=1, keepdims=True)
         q = s / norm
@@ -72,7 +90,7 @@ class RecordedMotion:
 
     def poses(self, t_ns: np.ndarray) -> Trajectory:
         """The fitted poses (unit quaternions) and velocities at ``t_ns``."""
-        t = (np.asarray(t_ns, dtype=np.int64) - self.t0_ns).astype(float) / NS_PER_S
+        t = (np.asarray(t_ns, dtype=np.int64) - self.fit_t0_ns).astype(float) / NS_PER_S
         s = self.quaternion(t)
         return Trajectory(t_ns, self.position(t), s / np.linalg.norm(s, axis=1, keepdims=True),
                           self.position(t, 1))
@@ -84,6 +102,22 @@ def body_rate(q_xyzw: np.ndarray, dq_xyzw: np.ndarray) -> np.ndarray:
     v, w = q_xyzw[:, :3], q_xyzw[:, 3:]
     dv, dw = dq_xyzw[:, :3], dq_xyzw[:, 3:]
     return 2.0 * (w * dv - dw * v - np.cross(v, dv))
+
+
+def _without_jumps(t: np.ndarray, positions: np.ndarray) -> tuple[np.ndarray, int]:
+    """``positions`` with each step that departs from the median velocity of its
+    ``MEDIAN_STEPS`` neighbours by more than ``MAX_STEP_DEVIATION_MPS`` replaced by that
+    median (every later position moves with it), and how many steps were."""
+    dt = np.diff(t)[:, None]
+    velocity = np.diff(positions, axis=0) / dt
+    half = MEDIAN_STEPS // 2
+    padded = np.pad(velocity, ((half, half), (0, 0)), mode="edge")
+    median = np.median(sliding_window_view(padded, MEDIAN_STEPS, axis=0), axis=2)
+    jumps = np.linalg.norm(velocity - median, axis=1) > MAX_STEP_DEVIATION_MPS
+    if not jumps.any():
+        return positions, 0
+    steps = np.where(jumps[:, None], median, velocity) * dt
+    return positions[0] + np.vstack([np.zeros((1, 3)), np.cumsum(steps, axis=0)]), int(jumps.sum())
 
 
 def _continuous(q_xyzw: np.ndarray) -> np.ndarray:
