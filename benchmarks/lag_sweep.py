@@ -52,8 +52,10 @@ def main() -> int:
         full, _ = run({"backend": "isam2", **keyframe_rate(rate)}, recording)
         cells = []
         for lag in LAGS_S:
+            # the window by time alone: the bound on its keyframes would cut the long lags
             fixed, failures = run({"backend": "fixed_lag", "fixed_lag.lag_s": lag,
-                                   **keyframe_rate(rate)}, recording)
+                                   "fixed_lag.max_keyframes": 0, **keyframe_rate(rate)},
+                                  recording)
             rows.append({"rate_hz": rate, "lag_s": lag, "isam2_ate_m": full,
                          "fixed_lag_ate_m": fixed, "ratio": fixed / full,
                          "solver_failures": failures})

@@ -139,6 +139,7 @@ vio_backend:
     fixed_lag:
       lag_s: 2.0
       lag_keyframes: 0
+      max_keyframes: 16
       fej: true
       fej_states: all
       edge_policy: landmark

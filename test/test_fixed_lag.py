@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from gtsam.symbol_shorthand import X
 
-from vio_backend.core.config import Config
+from vio_backend.core.config import Config, ConfigError
 from vio_backend.core.covariance import pose_cov_gtsam_to_ros
 from vio_backend.core.estimator import Estimator
 from vio_backend.core.fixed_lag_backend import FixedLagBackend, schur_prior
@@ -118,6 +118,25 @@ def test_lag_in_keyframes_bounds_the_window():
     cfg = Config({"backend": "fixed_lag", "fixed_lag.lag_keyframes": 4})
     backend, _ = _pose_chain_backend(cfg, n=10)
     assert sorted(gtsam.Symbol(k).index() for k in backend.window_keys) == [6, 7, 8, 9]
+
+
+def test_a_bound_on_keyframes_shortens_a_window_by_time_only_when_it_is_reached():
+    def window(lag_s, max_keyframes):
+        cfg = Config({"backend": "fixed_lag", "fixed_lag.lag_s": lag_s,
+                      "fixed_lag.max_keyframes": max_keyframes, "zupt.confirm_s": 0.2})
+        backend, _ = _pose_chain_backend(cfg, n=10)  # one keyframe a second
+        return sorted(gtsam.Symbol(k).index() for k in backend.window_keys)
+
+    assert window(100.0, 4) == [6, 7, 8, 9]  # the bound
+    assert window(2.5, 4) == [7, 8, 9]  # the time, shorter
+    assert window(100.0, 0) == list(range(10))
+
+
+def test_a_bound_on_keyframes_below_the_rest_confirmation_is_refused():
+    with pytest.raises(ConfigError, match=r"'fixed_lag.max_keyframes': must hold more than "
+                                          r"zupt.confirm_s \(0.5 s\)"):
+        Config({"fixed_lag.max_keyframes": 5, "keyframe.min_interval_s": 0.1})
+    Config({"fixed_lag.max_keyframes": 6, "keyframe.min_interval_s": 0.1})
 
 
 def _watched_run(cfg):

@@ -242,6 +242,11 @@ PARAMETERS: tuple[ParamSpec, ...] = (
        "prior.", min=0.05, max=600.0),
     _p("fixed_lag.lag_keyframes", 0, "Window length in keyframes; when > 0 it is used instead "
        "of fixed_lag.lag_s.", min=0, max=10000),
+    _p("fixed_lag.max_keyframes", 16, "With fixed_lag.lag_s: at most this many keyframes in "
+       "the window (0: no bound). A fast flight makes keyframes at the highest rate, and the "
+       "window's dense block, whose elimination grows with the cube of its size, with "
+       "them: on V1_03 and V2_03 16 took a fifth off the time at the same ATE.",
+       min=0, max=10000),
     _p("fixed_lag.fej", True, "First-estimates Jacobians: the marginalization prior keeps the "
        "Jacobian and point of its creation, and landmarks in it keep that point in every "
        "factor. false is an ablation that relinearizes the prior at the current estimate."),
@@ -406,6 +411,13 @@ class Config:
             if baseline < 1e-3:
                 raise ConfigError("camera1.T_BC", f"cam1 sits at cam0 ({baseline * 1e3:.2g} mm "
                                   "apart): a stereo rig needs a baseline")
+        if 0 < self["fixed_lag.max_keyframes"] and (
+                self["fixed_lag.max_keyframes"] * self["keyframe.min_interval_s"]
+                <= self["zupt.confirm_s"]):
+            raise ConfigError("fixed_lag.max_keyframes",
+                              f"must hold more than zupt.confirm_s ({self['zupt.confirm_s']} s) "
+                              f"of keyframes at keyframe.min_interval_s "
+                              f"({self['keyframe.min_interval_s']} s)")
         if 0 < self["fixed_lag.lag_keyframes"] < 2:
             raise ConfigError("fixed_lag.lag_keyframes",
                               "must be 0 (use fixed_lag.lag_s) or at least 2")

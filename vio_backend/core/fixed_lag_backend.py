@@ -103,6 +103,7 @@ class FixedLagBackend:
     def __init__(self, cfg: Config) -> None:
         self.lag_s = cfg["fixed_lag.lag_s"]
         self.lag_keyframes = cfg["fixed_lag.lag_keyframes"]
+        self.max_keyframes = cfg["fixed_lag.max_keyframes"]
         self.fej = cfg["fixed_lag.fej"]
         self.fej_all = self.fej and cfg["fixed_lag.fej_states"] == "all"
         self.max_iterations = cfg["fixed_lag.max_iterations"]
@@ -314,6 +315,8 @@ class FixedLagBackend:
             return -np.inf
         if self.lag_keyframes > 0:
             return stamps[-self.lag_keyframes] if len(stamps) > self.lag_keyframes else -np.inf
+        if 0 < self.max_keyframes < len(stamps):
+            return max(stamps[-1] - self.lag_s, stamps[-self.max_keyframes])
         return stamps[-1] - self.lag_s
 
     def leaving_keys(self, t_new: float) -> list[int]:
