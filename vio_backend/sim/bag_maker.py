@@ -121,7 +121,9 @@ def euroc_recording(folder: str | Path, cfg: Any, params: TrackParams, seed: int
     ``stereo``, cam1 (the configuration's ``camera1.*``) sees the same landmarks.
     ``imu_from_groundtruth``: the recorded flight's motion, fitted (``RecordedMotion``),
     with an IMU synthesized from it as for a synthetic flight (noise and biases as
-    ``synthetic_recording``'s), for sequences that come without imu0 data.
+    ``synthetic_recording``'s), for sequences that come without imu0 data; the ground
+    truth is then the fit, whose span leaves out the recording's first and last 0.5 s
+    (``start_offset_s`` counts from the fit's first pose).
     """
     gt = euroc.read_groundtruth(folder)
     if imu_from_groundtruth:
