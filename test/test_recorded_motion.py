@@ -144,6 +144,7 @@ def test_the_command_line_flies_a_sequence_from_its_motion(tmp_path: Path, capsy
     assert cli_main(["simulate", str(out), "--euroc", str(folder), "--duration", "3",
                      "--imu-from-groundtruth"]) == 0
     assert (out / "metadata.yaml").is_file()
+    assert "IMU (synthesized from the ground truth's motion)" in capsys.readouterr().out
     assert cli_main(["simulate", str(tmp_path / "b2"), "--synthetic",
                      "--imu-from-groundtruth"]) == 2
     assert "--imu-from-groundtruth needs --euroc" in capsys.readouterr().err

@@ -198,7 +198,9 @@ def _summary(args: argparse.Namespace, stream: list[StreamMessage], counts: dict
              source: Recording | Cam1Summary | None, faults: list[FaultSpec]) -> str:
     size_mb = sum(p.stat().st_size for p in args.out.rglob("*") if p.is_file()) / 1e6
     duration = (stream[-1].log_ns - stream[0].log_ns) / 1e9 if stream else 0.0
-    text = f"wrote {args.out}: {duration:.1f} s, {counts.get('/imu0', 0)} IMU, "
+    imu = f"{counts.get('/imu0', 0)} IMU" + (
+        " (synthesized from the ground truth's motion)" if args.imu_from_groundtruth else "")
+    text = f"wrote {args.out}: {duration:.1f} s, {imu}, "
     if isinstance(source, Recording):
         cam0 = [f.of_camera(0) for f in source.frames]
         tracks = np.array([len(f) for f in cam0])
