@@ -76,11 +76,8 @@ class RecordedMotion:
                    int(t_ns[0]) + margin, int(t_ns[-1]) - margin, stitched)
 
     def at(self, t_ns: np.ndarray) -> KinematicState:
-        """The state at integer-nanosecond stamps inside the fitted span."""
-        t_ns = np.asarray(t_ns, dtype=np.int64).ravel()
-        if len(t_ns) and (t_ns.min() < self.t0_ns or t_ns.max() > self.t_end_ns):
-            raise ValueError("stamps outside the span of the fitted ground truth")
-        t = (t_ns - self.fit_t0_ns).astype(float) / NS_PER_S
+        """The state at integer-nanosecond stamps inside the offered span."""
+        t_ns, t = self._seconds(t_ns)
         s, ds = self.quaternion(t), self.quaternion(t, 1)
         norm = np.linalg.norm(s, axis=1, keepdims=True)
         q = s / norm
@@ -90,10 +87,18 @@ class RecordedMotion:
 
     def poses(self, t_ns: np.ndarray) -> Trajectory:
         """The fitted poses (unit quaternions) and velocities at ``t_ns``."""
-        t = (np.asarray(t_ns, dtype=np.int64) - self.fit_t0_ns).astype(float) / NS_PER_S
+        t_ns, t = self._seconds(t_ns)
         s = self.quaternion(t)
         return Trajectory(t_ns, self.position(t), s / np.linalg.norm(s, axis=1, keepdims=True),
                           self.position(t, 1))
+
+    def _seconds(self, t_ns: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The stamps (int64) and the spline's time [s] of each; stamps outside the offered
+        span are refused."""
+        t_ns = np.asarray(t_ns, dtype=np.int64).ravel()
+        if len(t_ns) and (t_ns.min() < self.t0_ns or t_ns.max() > self.t_end_ns):
+            raise ValueError("stamps outside the span of the fitted ground truth")
+        return t_ns, (t_ns - self.fit_t0_ns).astype(float) / NS_PER_S
 
 
 def body_rate(q_xyzw: np.ndarray, dq_xyzw: np.ndarray) -> np.ndarray:
