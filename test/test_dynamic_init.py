@@ -18,7 +18,7 @@ from vio_backend.core.imu_buffer import ImuBuffer
 from vio_backend.core.types import ImuSample
 from vio_backend.sim.bag_maker import Recording, synthetic_recording
 from vio_backend.sim.features import StereoParams, TrackParams
-from vio_backend.sim.trajectory import NS_PER_S, MotionSpec, Sinusoid
+from vio_backend.sim.trajectory import NS_PER_S, MotionSpec, Sinusoid, flight
 
 pytestmark = pytest.mark.slow
 
@@ -171,6 +171,34 @@ def test_a_window_with_too_little_acceleration_is_refused_not_guessed():
     assert not result.ok
     assert result.reason.startswith("scale not observable")
     assert result.figures.scale_std > dynamic_init.MAX_SCALE_STD
+
+
+def test_a_miniature_scale_is_refused_not_handed_over(monkeypatch):
+    """A slow flight (0.3 of the speed), 100 tracks, frames 3.15-6.0 s after a start in
+    full motion: the linear alignment starts the refinement 25x low, and the refinement
+    settles on a miniature of the window, 13x too small, whose marginal says 8 %. Without
+    the second refinement it is accepted; with it, refused with the reason. The same
+    flight's later windows are not affected: see the grid in README, "Starting in
+    motion"."""
+    recording = synthetic_recording(CFG, TrackParams(target_per_frame=100), 5,
+                                    duration_s=7.0, spec=flight(0.3, 1.0, moving_start=True))
+    buffer = ImuBuffer()
+    for t, acc, gyro in zip(recording.imu_t_ns, recording.imu_acc, recording.imu_gyro):
+        buffer.add(ImuSample(int(t), acc, gyro))
+    t0 = recording.imu_t_ns[0]
+    frames = dynamic_init.select_frames(
+        [f.to_feature_frame() for f in recording.frames
+         if 3.1 * NS_PER_S <= f.t_ns - t0 <= 6.0 * NS_PER_S])
+    result = dynamic_init.initialize(frames, buffer, CFG)
+    print(result.reason, result.figures)
+    assert not result.ok
+    assert result.reason.startswith("scale not confirmed (refined again from 3x its scale")
+    assert abs(result.figures.second_start_ratio - 1.0) > 0.5
+    monkeypatch.setattr(dynamic_init, "MAX_SCALE_DISAGREEMENT", np.inf)
+    unchecked = dynamic_init.initialize(frames, buffer, CFG)
+    assert unchecked.ok, unchecked.reason
+    assert errors(unchecked, recording)["scale"] > 0.8  # the miniature: 13x too small
+    assert unchecked.figures.scale_sigma < dynamic_init.MAX_SCALE_SIGMA
 
 
 def test_too_few_frames_are_refused():

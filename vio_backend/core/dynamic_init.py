@@ -6,7 +6,8 @@ vision-only structure from motion up to scale (``sfm.py``), then visual-inertial
 alignment for gyro bias, velocities, gravity and scale (``vi_alignment.py``). A solution
 is refused, with the reason, when the window cannot carry it: too little parallax, too
 few inliers, a negative or implausible scale, a gravity magnitude far from the known one,
-a large alignment residual.
+a large alignment residual, or a scale that is not unique (refined again from a larger
+scale, the window does not come back to it).
 
 The aligned guess then starts a batch Levenberg-Marquardt over the window with the factors
 the backend uses (``CombinedImuFactor`` preintegrated as in ``preintegration.py``, smart
@@ -67,6 +68,17 @@ MAX_VELOCITY_SIGMA = 0.15  # [m/s], newest state's marginal after the refinement
 # above it the window is refused and slides on, so a start several sigma off the true
 # scale cannot happen; 0.1 lets a 2 s room-flight window through.
 MAX_SCALE_SIGMA = 0.10
+# A window can have two scales. On slow flights a miniature scene, 10-25x smaller and seen
+# from centimetre moves, fits the images as well as the real one, and the IMU tells the
+# two apart only by accelerations near its noise. The linear alignment errs low (it
+# leaves out the accelerometer bias, and the SfM's noise dilutes its fit), so it can start
+# the refinement in the miniature's basin, and the marginal, linearized there, still says
+# 6-10 %. So a window that passes every other test is refined a second time, from its
+# solution with every displacement from the first state and every velocity this many
+# times larger. From a window's real scale the second refinement comes back, within this
+# fraction; from a miniature it does not (it stays where it was put, or goes elsewhere).
+SECOND_START_SCALE = 3.0
+MAX_SCALE_DISAGREEMENT = 0.1
 MAX_ROTATION_RESIDUAL_DEG = 1.0  # SfM vs gyro rotations after the bias
 MAX_SPEED = 20.0  # [m/s], as recovery.max_speed
 # Batch refinement: gauge prior (position [m] and yaw [rad] of the first state; roll and
@@ -108,6 +120,7 @@ class InitFigures:
     alignment_residual: float = 0.0
     rotation_residual_deg: float = 0.0
     scale_sigma: float = 0.0  # relative, from the refinement's marginal
+    second_start_ratio: float = 0.0  # the second refinement's distance / the first's
     duration_ms: float = 0.0
     stereo_pairs: int = 0  # (point, frame) pairs whose stereo depth set the scale
 
@@ -180,7 +193,8 @@ def initialize(frames: Sequence[FeatureFrame], imu: ImuBuffer, cfg: Config) -> D
         return refuse(why)
     guess = _world_states(frames, structure, alignment, cfg.T_BC)
     try:
-        states, joint, bias_cov = _refine(guess, structure, cam1, windows, params, cfg)
+        graph, solution = _refine(guess, structure, cam1, windows, params, cfg)
+        states, joint, bias_cov = _marginals(graph, solution, guess)
     except RuntimeError as exc:  # GTSAM: indeterminate system, cheirality
         return refuse(f"refinement failed: {exc}")
     if not np.all(np.isfinite(joint)) or np.linalg.norm(states[-1].velocity) > MAX_SPEED:
@@ -192,6 +206,15 @@ def initialize(frames: Sequence[FeatureFrame], imu: ImuBuffer, cfg: Config) -> D
     velocity_sigma = float(np.sqrt(np.linalg.eigvalsh(joint[6:, 6:]).max()))
     if velocity_sigma > MAX_VELOCITY_SIGMA:
         return refuse(f"velocity not observable enough (sigma {velocity_sigma:.2f} m/s)")
+    try:
+        second = _optimize(graph, _scaled(solution, len(guess), SECOND_START_SCALE))
+    except RuntimeError as exc:
+        return refuse(f"second refinement failed: {exc}")
+    figures = replace(figures, second_start_ratio=_distance(second, len(guess))
+                      / max(_distance(solution, len(guess)), 1e-12))
+    if abs(figures.second_start_ratio - 1.0) > MAX_SCALE_DISAGREEMENT:
+        return refuse(f"scale not confirmed (refined again from {SECOND_START_SCALE:g}x its "
+                      f"scale, the window ends at {figures.second_start_ratio:.2f}x)")
     return DynamicInit(True, "initialized in motion", _timed(figures, start), states, joint,
                        bias_cov)
 
@@ -250,6 +273,26 @@ def _timed(figures: InitFigures, start: float) -> InitFigures:
     return replace(figures, duration_ms=(time.perf_counter() - start) * 1e3)
 
 
+def _distance(values: gtsam.Values, count: int) -> float:
+    """The body's displacement from the window's first state to its newest [m]."""
+    return float(np.linalg.norm(np.asarray(values.atPose3(X(count - 1)).translation())
+                                - np.asarray(values.atPose3(X(0)).translation())))
+
+
+def _scaled(values: gtsam.Values, count: int, factor: float) -> gtsam.Values:
+    """The window's states with every displacement from the first state and every
+    velocity ``factor`` times larger (rotations and biases kept)."""
+    out = gtsam.Values()
+    p0 = np.asarray(values.atPose3(X(0)).translation())
+    for k in range(count):
+        pose = values.atPose3(X(k))
+        out.insert(X(k), gtsam.Pose3(pose.rotation(),
+                                     p0 + factor * (np.asarray(pose.translation()) - p0)))
+        out.insert(V(k), factor * np.asarray(values.atVector(V(k))))
+        out.insert(B(k), values.atConstantBias(B(k)))
+    return out
+
+
 def _scale_sigma(states: list[InitState], joint: np.ndarray) -> float:
     """Relative sigma of the distance travelled over the window: the newest position's
     marginal along the displacement (the first position is the gauge, held fixed), over
@@ -298,9 +341,8 @@ def _world_states(frames: list[FeatureFrame], structure: sfm.SfmResult,
 def _refine(guess: list[InitState], structure: sfm.SfmResult,
             cam1: dict[int, dict[int, np.ndarray]], windows: list,
             params: gtsam.PreintegrationCombinedParams, cfg: Config
-            ) -> tuple[list[InitState], np.ndarray, np.ndarray]:
-    """Batch LM over the window from the aligned guess; the refined states and the
-    newest state's marginals. The SfM's inlier tracks take their cam1 observations
+            ) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values]:
+    """Batch LM over the window from the aligned guess: its graph and solution. The SfM's inlier tracks take their cam1 observations
     (``cam1``: track id -> {frame index: pixel}) too. Observations the solution
     reprojects beyond ``tracks.outlier_gate_sigma`` are dropped and the window solved
     once more: the SfM's RANSAC thresholds (several pixels) let wrong matches through
@@ -315,6 +357,12 @@ def _refine(guess: list[InitState], structure: sfm.SfmResult,
     if sum(map(len, kept.values())) < sum(map(len, observations.values())):
         graph, _ = window_graph(guess, kept, windows, params, cfg)
         result = _optimize(graph, result)
+    return graph, result
+
+
+def _marginals(graph: gtsam.NonlinearFactorGraph, result: gtsam.Values,
+               guess: list[InitState]) -> tuple[list[InitState], np.ndarray, np.ndarray]:
+    """The refined states and the newest state's marginals: [pose; velocity] and bias."""
     marginals = gtsam.Marginals(graph, result)
     last = len(guess) - 1
     joint = marginals.jointMarginalCovariance(gtsam.KeyVector([X(last), V(last)])).fullMatrix()
