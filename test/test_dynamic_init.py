@@ -176,10 +176,10 @@ def test_a_window_with_too_little_acceleration_is_refused_not_guessed():
 def test_a_miniature_scale_is_refused_not_handed_over(monkeypatch):
     """A slow flight (0.3 of the speed), 100 tracks, frames 3.15-6.0 s after a start in
     full motion: the linear alignment starts the refinement 25x low, and the refinement
-    settles on a miniature of the window, 13x too small, whose marginal says 8 %. Without
-    the second refinement it is accepted; with it, refused with the reason. The same
-    flight's later windows are not affected: see the grid in README, "Starting in
-    motion"."""
+    settles on a miniature of the window, 13x too small, whose marginal says 8 %. Each of
+    the two checks refuses it with its reason (the points within a few lever arms of the
+    camera; a second refinement from 3x that does not come back); without both it is
+    accepted."""
     recording = synthetic_recording(CFG, TrackParams(target_per_frame=100), 5,
                                     duration_s=7.0, spec=flight(0.3, 1.0, moving_start=True))
     buffer = ImuBuffer()
@@ -192,8 +192,17 @@ def test_a_miniature_scale_is_refused_not_handed_over(monkeypatch):
     result = dynamic_init.initialize(frames, buffer, CFG)
     print(result.reason, result.figures)
     assert not result.ok
-    assert result.reason.startswith("scale not confirmed (refined again from 3x its scale")
-    assert abs(result.figures.second_start_ratio - 1.0) > 0.5
+    assert result.reason.startswith("scale not confirmed (the points lie 0.")
+    assert result.reason.endswith("within 4 lever arms: a miniature of the scene)")
+    assert result.figures.median_range_m < 0.1  # the real points are 3.5-6 m away
+
+    monkeypatch.setattr(dynamic_init, "MIN_RANGE_LEVER_ARMS", 0.0)
+    second_only = dynamic_init.initialize(frames, buffer, CFG)
+    assert not second_only.ok
+    assert second_only.reason.startswith("scale not confirmed (refined again from 3x its "
+                                         "scale")
+    assert abs(second_only.figures.second_start_ratio - 1.0) > 0.5
+
     monkeypatch.setattr(dynamic_init, "MAX_SCALE_DISAGREEMENT", np.inf)
     unchecked = dynamic_init.initialize(frames, buffer, CFG)
     assert unchecked.ok, unchecked.reason

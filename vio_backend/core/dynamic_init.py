@@ -41,6 +41,7 @@ from .preintegration import make_params, preintegrate
 from .rest import gravity_aligned_rotation
 from .smart_factors import SmartFactorBuilder
 from .tracks import Track
+from .triangulation import VALID
 from .types import FeatureFrame
 from .vi_alignment import Alignment, align
 
@@ -79,6 +80,13 @@ MAX_SCALE_SIGMA = 0.10
 # fraction; from a miniature it does not (it stays where it was put, or goes elsewhere).
 SECOND_START_SCALE = 3.0
 MAX_SCALE_DISAGREEMENT = 0.1
+# The miniature exists because of the camera's lever arm: the rotation swings the camera
+# through centimetres, and points a few lever arms away show the parallax that the real
+# translation gives far ones. A second refinement from 3x can fall back into it, so the
+# window is refused too when the median distance of its points from the nearest camera is
+# below this many lever arms (|T_BC's translation|). Real scales put the grid's points at
+# 3.5-6 m, 50-90 lever arms; the accepted miniatures had 0.01-0.21 m.
+MIN_RANGE_LEVER_ARMS = 4.0
 MAX_ROTATION_RESIDUAL_DEG = 1.0  # SfM vs gyro rotations after the bias
 MAX_SPEED = 20.0  # [m/s], as recovery.max_speed
 # Batch refinement: gauge prior (position [m] and yaw [rad] of the first state; roll and
@@ -121,6 +129,7 @@ class InitFigures:
     rotation_residual_deg: float = 0.0
     scale_sigma: float = 0.0  # relative, from the refinement's marginal
     second_start_ratio: float = 0.0  # the second refinement's distance / the first's
+    median_range_m: float = 0.0  # the refined points' median distance to the nearest camera
     duration_ms: float = 0.0
     stereo_pairs: int = 0  # (point, frame) pairs whose stereo depth set the scale
 
@@ -193,7 +202,7 @@ def initialize(frames: Sequence[FeatureFrame], imu: ImuBuffer, cfg: Config) -> D
         return refuse(why)
     guess = _world_states(frames, structure, alignment, cfg.T_BC)
     try:
-        graph, solution = _refine(guess, structure, cam1, windows, params, cfg)
+        graph, solution, kept = _refine(guess, structure, cam1, windows, params, cfg)
         states, joint, bias_cov = _marginals(graph, solution, guess)
     except RuntimeError as exc:  # GTSAM: indeterminate system, cheirality
         return refuse(f"refinement failed: {exc}")
@@ -206,6 +215,12 @@ def initialize(frames: Sequence[FeatureFrame], imu: ImuBuffer, cfg: Config) -> D
     velocity_sigma = float(np.sqrt(np.linalg.eigvalsh(joint[6:, 6:]).max()))
     if velocity_sigma > MAX_VELOCITY_SIGMA:
         return refuse(f"velocity not observable enough (sigma {velocity_sigma:.2f} m/s)")
+    figures = replace(figures, median_range_m=_median_range(kept, solution, cfg))
+    lever_arm = float(np.linalg.norm(cfg.T_BC[:3, 3]))
+    if figures.median_range_m < MIN_RANGE_LEVER_ARMS * lever_arm:
+        return refuse(f"scale not confirmed (the points lie {figures.median_range_m:.2f} m "
+                      f"from the camera, within {MIN_RANGE_LEVER_ARMS:g} lever arms: a "
+                      "miniature of the scene)")
     try:
         second = _optimize(graph, _scaled(solution, len(guess), SECOND_START_SCALE))
     except RuntimeError as exc:
@@ -279,6 +294,17 @@ def _distance(values: gtsam.Values, count: int) -> float:
                                 - np.asarray(values.atPose3(X(0)).translation())))
 
 
+def _median_range(observations: Views, values: gtsam.Values, cfg: Config) -> float:
+    """The median distance of the window's triangulated points from their nearest
+    camera at ``values`` [m]; 0 when none triangulates."""
+    builder = SmartFactorBuilder(cfg)
+    tracks = [_track(track_id, seen) for track_id, seen in observations.items()]
+    frames = sorted({k for seen in observations.values() for k, _ in seen})
+    found = builder.reprojections(tracks, builder.cameras(values, frames), parallax=False)
+    valid = np.asarray(found.status) == VALID
+    return float(np.median(np.asarray(found.min_range_m)[valid])) if valid.any() else 0.0
+
+
 def _scaled(values: gtsam.Values, count: int, factor: float) -> gtsam.Values:
     """The window's states with every displacement from the first state and every
     velocity ``factor`` times larger (rotations and biases kept)."""
@@ -341,8 +367,9 @@ def _world_states(frames: list[FeatureFrame], structure: sfm.SfmResult,
 def _refine(guess: list[InitState], structure: sfm.SfmResult,
             cam1: dict[int, dict[int, np.ndarray]], windows: list,
             params: gtsam.PreintegrationCombinedParams, cfg: Config
-            ) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values]:
-    """Batch LM over the window from the aligned guess: its graph and solution. The
+            ) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values, Views]:
+    """Batch LM over the window from the aligned guess: its graph, solution and the
+    observations it kept. The
     SfM's inlier tracks take their cam1 observations (``cam1``: track id -> {frame index:
     pixel}) too. Observations the solution reprojects beyond ``tracks.outlier_gate_sigma``
     are dropped and the window solved once more: the SfM's RANSAC thresholds (several
@@ -358,7 +385,7 @@ def _refine(guess: list[InitState], structure: sfm.SfmResult,
     if sum(map(len, kept.values())) < sum(map(len, observations.values())):
         graph, _ = window_graph(guess, kept, windows, params, cfg)
         result = _optimize(graph, result)
-    return graph, result
+    return graph, result, kept
 
 
 def _marginals(graph: gtsam.NonlinearFactorGraph, result: gtsam.Values,
