@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from shared_data import euroc_sequence
-from vio_backend.core.config import Config
+from vio_backend.core.config import Config, render_yaml
 from vio_backend.io import euroc
 from vio_backend.io import messages as m
 from vio_backend.io.bag import bag_summary, read_messages
@@ -114,12 +114,26 @@ def test_corridor_flight(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
     assert min(len(p.frame) for p in frames[-20:]) >= 50
 
 
+def test_camera_and_imu_rates(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    """--camera-rate sets the image rate, imu.rate_hz of --config the IMU's."""
+    config = tmp_path / "rates.yaml"
+    config.write_text(render_yaml({"imu.rate_hz": 400.0}))
+    out = tmp_path / "rates"
+    assert simulate([str(out), "--synthetic", "--duration", "2", "--camera-rate", "30",
+                     "--config", str(config), "--features-per-frame", "20"]) == 0
+    assert capsys.readouterr().out.startswith(f"wrote {out}: 2.0 s, 801 IMU, 61 feature frames")
+    stamps = [x.t_ns for x in read_messages(out, ["/cam0/features"])]
+    np.testing.assert_allclose(np.diff(stamps), 1e9 / 30, atol=1)
+
+
 @pytest.mark.parametrize("argv, reason", [
     (["--euroc", "does-not-exist"], "does-not-exist: no such directory"),
     (["--synthetic", "--duration", "-1"], "--duration must be > 0"),
     (["--synthetic", "--outlier-fraction", "2"], "outlier_fraction must be in [0, 1)"),
     (["--synthetic", "--config", "missing.yaml"], "cannot read missing.yaml"),
     (["--synthetic", "--corridor", "0"], "--corridor must be > 0 m/s, got 0.0"),
+    (["--synthetic", "--camera-rate", "0"], "camera rate must be > 0 Hz and at most the IMU's"),
+    (["--euroc", "x", "--camera-rate", "30"], "--camera-rate needs --synthetic"),
 ])
 def test_bad_input(tmp_path: Path, capsys: pytest.CaptureFixture, argv: list[str],
                    reason: str) -> None:

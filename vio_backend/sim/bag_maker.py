@@ -182,13 +182,17 @@ def synthetic_recording(cfg: Any, params: TrackParams, seed: int, duration_s: fl
                         gyro_bias: tuple[float, float, float] = DEFAULT_GYRO_BIAS,
                         acc_bias: tuple[float, float, float] = DEFAULT_ACC_BIAS,
                         landmark_density_per_m2: float = 8.0, *,
-                        stereo: StereoParams | None = None) -> Recording:
+                        stereo: StereoParams | None = None,
+                        camera_rate_hz: float = CAMERA_RATE_HZ) -> Recording:
     """A fully synthetic recording in a 10 m x 10 m x 4 m room (with a cruise, a 3 m wide
     corridor along its path: ``corridor_landmarks``). The ground truth (at the
     IMU rate) also carries the true velocity and biases. With ``stereo``, cam1 (the
     configuration's ``camera1.*``) sees the same landmarks."""
     if duration_s <= 0:
         raise ValueError(f"duration must be > 0 s, got {duration_s}")
+    if not 0 < camera_rate_hz <= cfg["imu.rate_hz"]:
+        raise ValueError(f"camera rate must be > 0 Hz and at most the IMU's "
+                         f"({cfg['imu.rate_hz']:g} Hz), got {camera_rate_hz:g}")
     trajectory = SyntheticTrajectory(spec)
     t0 = trajectory.t0_ns
     t_end = t0 + round(duration_s * NS_PER_S)
@@ -200,7 +204,7 @@ def synthetic_recording(cfg: Any, params: TrackParams, seed: int, duration_s: fl
     quats = np.array([rot_to_quat(R) for R in truth.R_WB])
     gt = Trajectory(imu.t_ns, truth.p_W, quats, truth.v_W, imu.bias_gyro, imu.bias_acc)
 
-    stamps = regular_stamps(t0, t_end, CAMERA_RATE_HZ)
+    stamps = regular_stamps(t0, t_end, camera_rate_hz)
     at_images = trajectory.at(stamps)
     if any(spec.cruise):  # a cruise leaves any room: a corridor along its path
         landmarks = corridor_landmarks(truth.p_W, rng_landmarks, landmark_density_per_m2)

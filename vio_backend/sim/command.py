@@ -25,9 +25,9 @@ import numpy as np
 from ..core.config import Config, ConfigError, load_config
 from ..io.bag import BagError
 from ..io.messages import RosbagsTypes
-from .bag_maker import (STEREO_TOPICS, TOPICS, Recording, StreamMessage, bag_stream,
-                        euroc_recording, recording_messages, stereo_rng, synthetic_recording,
-                        write_stream)
+from .bag_maker import (CAMERA_RATE_HZ, STEREO_TOPICS, TOPICS, Recording, StreamMessage,
+                        bag_stream, euroc_recording, recording_messages, stereo_rng,
+                        synthetic_recording, write_stream)
 from .faults import (FaultContext, FaultSpec, apply_file_faults, apply_stream_faults,
                      describe_faults, parse_fault, write_fault_record)
 from .features import StereoParams, TrackParams
@@ -71,6 +71,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--track-lifetime", type=float, default=30.0, metavar="FRAMES",
                         help="synthetic, EuRoC: mean track lifetime in images before random "
                              "loss (default 30)")
+    parser.add_argument("--camera-rate", type=float, metavar="HZ",
+                        help=f"synthetic: image rate [Hz] (default {CAMERA_RATE_HZ:g}; the IMU's "
+                             "is imu.rate_hz of --config)")
     parser.add_argument("--pixel-noise", type=float, default=1.0, metavar="PX",
                         help="synthetic, EuRoC: measurement noise sigma [px] (default 1)")
     parser.add_argument("--stereo", action="store_true",
@@ -161,7 +164,9 @@ def _record(args: argparse.Namespace, cfg: object, params: TrackParams,
     return synthetic_recording(cfg, params, args.seed,
                                60.0 if args.duration is None else args.duration, spec,
                                args.imu_noise, tuple(args.gyro_bias), tuple(args.acc_bias),
-                               stereo=stereo)
+                               stereo=stereo,
+                               camera_rate_hz=CAMERA_RATE_HZ if args.camera_rate is None
+                               else args.camera_rate)
 
 
 def _prepare_output(out: Path, overwrite: bool) -> None:
@@ -178,6 +183,9 @@ def _source(args: argparse.Namespace, cfg: Config
             ) -> tuple[dict[str, str], list[StreamMessage], Recording | Cam1Summary | None]:
     """Topics and messages of the requested source (and the recording behind them, or for
     a bag given cam1 rows what was added)."""
+    if args.camera_rate is not None and not args.synthetic:
+        raise ValueError("--camera-rate needs --synthetic (EuRoC images and a bag's keep "
+                         "their stamps)")
     stereo = _stereo(args, cfg)
     if args.from_bag is not None:
         topics, stream = bag_stream(args.from_bag, args.start_offset, args.duration)
