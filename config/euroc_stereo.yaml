@@ -91,6 +91,7 @@ vio_backend:
     init:
       mode: auto
       motion_retry_s: 0.5
+      min_range_lever_arms: 4.0
       rest_window_s: 1.0
       acc_norm_tolerance: 0.25
       acc_mean_drift: 0.15

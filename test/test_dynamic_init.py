@@ -196,15 +196,15 @@ def test_a_miniature_scale_is_refused_not_handed_over(monkeypatch):
     assert result.reason.endswith("within 4 lever arms: a miniature of the scene)")
     assert result.figures.median_range_m < 0.1  # the real points are 3.5-6 m away
 
-    monkeypatch.setattr(dynamic_init, "MIN_RANGE_LEVER_ARMS", 0.0)
-    second_only = dynamic_init.initialize(frames, buffer, CFG)
+    no_range = Config({"init.min_range_lever_arms": 0.0})
+    second_only = dynamic_init.initialize(frames, buffer, no_range)
     assert not second_only.ok
     assert second_only.reason.startswith("scale not confirmed (refined again from 3x its "
                                          "scale")
     assert abs(second_only.figures.second_start_ratio - 1.0) > 0.5
 
     monkeypatch.setattr(dynamic_init, "MAX_SCALE_DISAGREEMENT", np.inf)
-    unchecked = dynamic_init.initialize(frames, buffer, CFG)
+    unchecked = dynamic_init.initialize(frames, buffer, no_range)
     assert unchecked.ok, unchecked.reason
     assert errors(unchecked, recording)["scale"] > 0.8  # the miniature: 13x too small
     assert unchecked.figures.scale_sigma < dynamic_init.MAX_SCALE_SIGMA

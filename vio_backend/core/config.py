@@ -137,6 +137,11 @@ PARAMETERS: tuple[ParamSpec, ...] = (
        "whichever of the two is confirmed first.", choices=("auto", "rest", "motion")),
     _p("init.motion_retry_s", 0.5, "While waiting, a start in motion is tried at most this "
        "often (each try costs a few hundred ms) [s].", min=0.0, max=10.0),
+    _p("init.min_range_lever_arms", 4.0, "A start in motion is refused while the median "
+       "distance of the window's points from the camera is below this many lever arms (the "
+       "length of camera.T_BC's translation): a slow window can fit a miniature of the "
+       "scene, its points a few lever arms away, whose linearized scale sigma looks fine "
+       "(0: no such check).", min=0.0, max=1000.0),
     _p("init.rest_window_s", 1.0, "Length of IMU data that must look static before the "
        "estimator initializes from it [s].", min=0.2, max=30.0),
     _p("init.acc_norm_tolerance", 0.25, "At rest the mean specific-force norm is within this "

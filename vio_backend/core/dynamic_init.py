@@ -84,9 +84,8 @@ MAX_SCALE_DISAGREEMENT = 0.1
 # through centimetres, and points a few lever arms away show the parallax that the real
 # translation gives far ones. A second refinement from 3x can fall back into it, so the
 # window is refused too when the median distance of its points from the nearest camera is
-# below this many lever arms (|T_BC's translation|). Real scales put the grid's points at
-# 3.5-6 m, 50-90 lever arms; the accepted miniatures had 0.01-0.21 m.
-MIN_RANGE_LEVER_ARMS = 4.0
+# below ``init.min_range_lever_arms`` lever arms (|T_BC's translation|). Real scales put the
+# grid's points at 3.5-6 m, 50-90 lever arms; the accepted miniatures had 0.01-0.21 m.
 MAX_ROTATION_RESIDUAL_DEG = 1.0  # SfM vs gyro rotations after the bias
 MAX_SPEED = 20.0  # [m/s], as recovery.max_speed
 # Batch refinement: gauge prior (position [m] and yaw [rad] of the first state; roll and
@@ -216,11 +215,11 @@ def initialize(frames: Sequence[FeatureFrame], imu: ImuBuffer, cfg: Config) -> D
     if velocity_sigma > MAX_VELOCITY_SIGMA:
         return refuse(f"velocity not observable enough (sigma {velocity_sigma:.2f} m/s)")
     figures = replace(figures, median_range_m=_median_range(kept, solution, cfg))
-    lever_arm = float(np.linalg.norm(cfg.T_BC[:3, 3]))
-    if figures.median_range_m < MIN_RANGE_LEVER_ARMS * lever_arm:
+    lever_arms = cfg["init.min_range_lever_arms"]
+    if figures.median_range_m < lever_arms * float(np.linalg.norm(cfg.T_BC[:3, 3])):
         return refuse(f"scale not confirmed (the points lie {figures.median_range_m:.2f} m "
-                      f"from the camera, within {MIN_RANGE_LEVER_ARMS:g} lever arms: a "
-                      "miniature of the scene)")
+                      f"from the camera, within {lever_arms:g} lever arms: a miniature of "
+                      "the scene)")
     try:
         second = _optimize(graph, _scaled(solution, len(guess), SECOND_START_SCALE))
     except RuntimeError as exc:
