@@ -6,8 +6,9 @@ vision-only structure from motion up to scale (``sfm.py``), then visual-inertial
 alignment for gyro bias, velocities, gravity and scale (``vi_alignment.py``). A solution
 is refused, with the reason, when the window cannot carry it: too little parallax, too
 few inliers, a negative or implausible scale, a gravity magnitude far from the known one,
-a large alignment residual, or a scale that is not unique (refined again from a larger
-scale, the window does not come back to it).
+a large alignment residual, or a miniature of the window (a second solution of slow
+windows: its points within a few lever arms of the camera, or a refinement restarted from
+a larger scale that does not come back).
 
 The aligned guess then starts a batch Levenberg-Marquardt over the window with the factors
 the backend uses (``CombinedImuFactor`` preintegrated as in ``preintegration.py``, smart
