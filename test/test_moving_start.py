@@ -9,6 +9,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from vio_backend.core import dynamic_init
 from vio_backend.core.config import Config
 from vio_backend.core.estimator import Estimator
 from vio_backend.core.types import TrackingState
@@ -119,3 +120,22 @@ def test_a_gentle_cruise_is_never_started_from_a_wrong_rest():
         return
     assert info.mode_used == "motion"
     assert ate(trajectory_of(outputs), recording.groundtruth).rmse_m < 0.1
+
+
+def test_a_slow_sparse_flight_never_starts_from_a_miniature(monkeypatch):
+    """30 tracks per image, speed 0.4, gentle turns (seed 2): the first window that passed
+    every earlier test was a miniature of the scene, 25x too small (its marginal said 9 %),
+    and the run ended more than a metre off. With the miniature checks that window is
+    refused, the start comes later from the real scale, and the run holds the bound."""
+    recording = synthetic_recording(CFG, TrackParams(target_per_frame=30), seed=2,
+                                    duration_s=30.0, spec=flight(0.4, 0.5, moving_start=True))
+    estimator = Estimator(CFG)
+    outputs = feed.run(estimator, recording)
+    assert estimator.init_info is not None and estimator.init_info.mode_used == "motion"
+    assert ate(trajectory_of(outputs), recording.groundtruth).rmse_m < 0.1
+
+    monkeypatch.setattr(dynamic_init, "MAX_SCALE_DISAGREEMENT", np.inf)
+    unchecked = Estimator(Config({"init.min_range_lever_arms": 0.0}))
+    early = feed.run(unchecked, recording)
+    assert (early[0].estimate.t_ns - outputs[0].estimate.t_ns) * 1e-9 < -10.0
+    assert ate(trajectory_of(early), recording.groundtruth).rmse_m > 0.5
