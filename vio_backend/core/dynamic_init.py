@@ -369,12 +369,11 @@ def _refine(guess: list[InitState], structure: sfm.SfmResult,
             params: gtsam.PreintegrationCombinedParams, cfg: Config
             ) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values, Views]:
     """Batch LM over the window from the aligned guess: its graph, solution and the
-    observations it kept. The
-    SfM's inlier tracks take their cam1 observations (``cam1``: track id -> {frame index:
-    pixel}) too. Observations the solution reprojects beyond ``tracks.outlier_gate_sigma``
-    are dropped and the window solved once more: the SfM's RANSAC thresholds (several
-    pixels) let wrong matches through that still pull the scale (10 % outliers moved it
-    by 2.4 sigma before this)."""
+    observations it kept. The SfM's inlier tracks take their cam1 observations (``cam1``:
+    track id -> {frame index: pixel}) too. Observations the solution reprojects beyond
+    ``tracks.outlier_gate_sigma`` are dropped and the window solved once more: the SfM's
+    RANSAC thresholds (several pixels) let wrong matches through that still pull the
+    scale (10 % outliers moved it by 2.4 sigma before this)."""
     observations = {
         track_id: {**{(k, 0): uv for k, uv in seen.items()},
                    **{(k, 1): uv for k, uv in cam1.get(track_id, {}).items()}}
