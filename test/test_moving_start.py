@@ -53,13 +53,17 @@ def test_a_moving_bag_starts_in_motion_within_2_s(seed):
     assert ate(trajectory_of(outputs), recording.groundtruth).rmse_m < 0.08
 
 
+@pytest.mark.parametrize("tracks", [30, 20])
 @pytest.mark.parametrize("seed", [1, 2, 3])
-def test_thirty_tracks_per_image_start_in_motion(seed):
-    """A sparse front-end (30 tracks per image): its points, triangulated from a pair of
-    little parallax, reproject several pixels off in the window's far frames, and a PnP
-    gate at the pixel noise refused every window (the run waited for a rest that never
-    came). The start comes later than with 100 tracks, but from the data."""
-    recording = synthetic_recording(CFG, TrackParams(target_per_frame=30), seed,
+def test_sparse_tracks_start_in_motion(seed, tracks):
+    """A sparse front-end (30 or 20 tracks per image): its points, triangulated from a
+    pair of little parallax, reproject several pixels off in the window's far frames, and
+    a PnP gate at the pixel noise refused every window (the run waited for a rest that
+    never came). With 20 tracks, few of which live from one frame to a frame 1 s later,
+    no pair shared the 20 tracks once asked, and a frame rarely saw 10 of the pair's
+    points (two of these flights never started in 40 s, one after 10.5 s). The start
+    comes later than with 100 tracks, but from the data."""
+    recording = synthetic_recording(CFG, TrackParams(target_per_frame=tracks), seed,
                                     duration_s=16.0, spec=flight(moving_start=True))
     estimator = Estimator(CFG)
     outputs = feed.run(estimator, recording)
@@ -123,10 +127,11 @@ def test_a_gentle_cruise_is_never_started_from_a_wrong_rest():
 
 
 def test_a_slow_sparse_flight_never_starts_from_a_miniature(monkeypatch):
-    """30 tracks per image, speed 0.4, gentle turns (seed 2): the first window that passed
-    every earlier test was a miniature of the scene, 25x too small (its marginal said 9 %),
-    and the run ended more than a metre off. With the miniature checks that window is
-    refused, the start comes later from the real scale, and the run holds the bound."""
+    """30 tracks per image, speed 0.4, gentle turns (seed 2): the first window that passes
+    every earlier test is a miniature of the scene (its marginal says 8 %), and the run
+    started from it ends 0.13 m off (1.07 m before sparse reference pairs were tried,
+    from an earlier miniature). With the miniature checks that window is refused, the
+    start comes 2.5 s later from the real scale, and the run holds the bound (0.032 m)."""
     recording = synthetic_recording(CFG, TrackParams(target_per_frame=30), seed=2,
                                     duration_s=30.0, spec=flight(0.4, 0.5, moving_start=True))
     estimator = Estimator(CFG)
@@ -137,5 +142,5 @@ def test_a_slow_sparse_flight_never_starts_from_a_miniature(monkeypatch):
     monkeypatch.setattr(dynamic_init, "MAX_SCALE_DISAGREEMENT", np.inf)
     unchecked = Estimator(Config({"init.min_range_lever_arms": 0.0}))
     early = feed.run(unchecked, recording)
-    assert (early[0].estimate.t_ns - outputs[0].estimate.t_ns) * 1e-9 < -10.0
-    assert ate(trajectory_of(early), recording.groundtruth).rmse_m > 0.5
+    assert (early[0].estimate.t_ns - outputs[0].estimate.t_ns) * 1e-9 <= -2.0
+    assert ate(trajectory_of(early), recording.groundtruth).rmse_m > 0.1

@@ -31,9 +31,14 @@ from gtsam.symbol_shorthand import C, L
 from .types import FeatureFrame
 
 # Reference pair: at least this many shared tracks, and this rotation-compensated median
-# parallax [px] (VINS-Mono asks 30 px of average parallax with >= 20 correspondences;
-# the median of the rotation-compensated flow is the stricter measure).
+# parallax [px] (VINS-Mono asks 30 px of average parallax with >= 20 correspondences of
+# its 150 features; the median of the rotation-compensated flow is the stricter measure).
+# A front-end with 20 tracks per image rarely keeps 20 of them from the reference frame to
+# the newest, so frames sharing fewer (down to SPARSE_PAIR_TRACKS) are tried when no
+# frame sharing MIN_PAIR_TRACKS gives a pair: the pair only seeds the window, whose
+# scale, gravity and refinement are judged on every track and the IMU afterwards.
 MIN_PAIR_TRACKS = 20
+SPARSE_PAIR_TRACKS = 12
 MIN_PARALLAX_PX = 15.0
 # RANSAC thresholds [px] at 1 px feature noise: the essential matrix, a point's
 # reprojection into the two frames it is triangulated from, and PnP. A point triangulated
@@ -50,9 +55,11 @@ PNP_RANSAC_PX = 8.0
 # OpenCV run to its 1000 iterations on every frame of the window: 4 s per attempt.
 RANSAC_ITERATIONS = 200
 MAX_PAIRS_TRIED = 5
-# Inliers needed: of the reference pair, and of each PnP.
-MIN_PAIR_INLIERS = 15
-MIN_PNP_INLIERS = 10
+# Inliers needed: of the reference pair, and of each PnP (EPnP needs 4 points at least;
+# 6 leave RANSAC a check). A pair of GOOD_PAIR_INLIERS is taken at once, the oldest first.
+MIN_PAIR_INLIERS = 10
+GOOD_PAIR_INLIERS = 30
+MIN_PNP_INLIERS = 6
 # A point seen at less than this angle by its two farthest cameras is not triangulated.
 MIN_TRIANGULATION_DEG = 0.5
 # After the bundle adjustment an observation farther off than this [px] is an outlier.
@@ -133,47 +140,49 @@ def _reference_pair(tracks: dict[int, dict[int, np.ndarray]], n: int,
                     K: np.ndarray) -> SfmResult:
     """The reference frame l and its relative pose to the newest frame (``R_lc[0]``,
     ``p_lc[0]`` hold R, t of x_new = R x_l + t): the oldest frame with enough parallax
-    and twice the minimum of inliers, else the one of the most inliers with enough
+    and ``GOOD_PAIR_INLIERS``, else the one of the most inliers with enough
     parallax (old frames share few tracks with the newest one, young ones little
     parallax). At most ``MAX_PAIRS_TRIED`` frames are tried, spread over those sharing
-    enough tracks with the newest, oldest first."""
+    ``MIN_PAIR_TRACKS`` with the newest, oldest first; if none of them gives a pair, as
+    many of those sharing ``SPARSE_PAIR_TRACKS``."""
     newest = n - 1
     candidates: list[SfmResult] = []
     best_parallax, most_inliers, most_epipolar, most_flow = 0.0, 0, 0, 0.0
     shared = {l: [i for i, obs in tracks.items() if l in obs and newest in obs]
               for l in range(n - 1)}
-    usable = [l for l in range(n - 1) if len(shared[l]) >= MIN_PAIR_TRACKS]
-    if len(usable) > MAX_PAIRS_TRIED:
-        picks = np.linspace(0, len(usable) - 1, MAX_PAIRS_TRIED).round().astype(int)
-        usable = [usable[i] for i in sorted(set(picks))]
-    for l in usable:
-        ids = shared[l]
-        a = np.array([tracks[i][l] for i in ids])
-        b = np.array([tracks[i][newest] for i in ids])
-        most_flow = max(most_flow, float(np.median(np.linalg.norm(a - b, axis=1))))
-        E, mask = cv2.findEssentialMat(a, b, K, method=cv2.RANSAC, prob=0.999,
-                                       threshold=RANSAC_PX, maxIters=RANSAC_ITERATIONS)
-        if E is None or E.shape != (3, 3):
-            continue
-        most_epipolar = max(most_epipolar, int(np.count_nonzero(mask)))
-        _, R, t, mask = cv2.recoverPose(E, a, b, K, mask=mask)
-        inliers = mask.ravel() > 0
-        count = int(inliers.sum())
-        most_inliers = max(most_inliers, count)
-        if count < MIN_PAIR_INLIERS:
-            continue
-        parallax = _compensated_parallax(a[inliers], b[inliers], R, K)
-        best_parallax = max(best_parallax, parallax)
-        if parallax < MIN_PARALLAX_PX:
-            continue
-        pair = SfmResult(True, "ok", l, parallax, count, R[None], t.ravel()[None])
-        if count >= 2 * MIN_PAIR_INLIERS:
-            return pair
-        candidates.append(pair)
+    dense = [l for l in range(n - 1) if len(shared[l]) >= MIN_PAIR_TRACKS]
+    sparse = [l for l in range(n - 1) if SPARSE_PAIR_TRACKS <= len(shared[l]) < MIN_PAIR_TRACKS]
+    for tier in (dense, sparse):  # the sparse frames only when no dense one gives a pair
+        if candidates:
+            break
+        for l in _spread(tier):
+            ids = shared[l]
+            a = np.array([tracks[i][l] for i in ids])
+            b = np.array([tracks[i][newest] for i in ids])
+            most_flow = max(most_flow, float(np.median(np.linalg.norm(a - b, axis=1))))
+            E, mask = cv2.findEssentialMat(a, b, K, method=cv2.RANSAC, prob=0.999,
+                                           threshold=RANSAC_PX, maxIters=RANSAC_ITERATIONS)
+            if E is None or E.shape != (3, 3):
+                continue
+            most_epipolar = max(most_epipolar, int(np.count_nonzero(mask)))
+            _, R, t, mask = cv2.recoverPose(E, a, b, K, mask=mask)
+            inliers = mask.ravel() > 0
+            count = int(inliers.sum())
+            most_inliers = max(most_inliers, count)
+            if count < MIN_PAIR_INLIERS:
+                continue
+            parallax = _compensated_parallax(a[inliers], b[inliers], R, K)
+            best_parallax = max(best_parallax, parallax)
+            if parallax < MIN_PARALLAX_PX:
+                continue
+            pair = SfmResult(True, "ok", l, parallax, count, R[None], t.ravel()[None])
+            if count >= GOOD_PAIR_INLIERS:
+                return pair
+            candidates.append(pair)
     if candidates:
         return max(candidates, key=lambda pair: pair.pair_inliers)
     if most_inliers == 0:
-        return _refused(f"fewer than {MIN_PAIR_TRACKS} tracks shared with the newest frame")
+        return _refused(f"fewer than {SPARSE_PAIR_TRACKS} tracks shared with the newest frame")
     if most_flow < MIN_PARALLAX_PX:
         return _refused(f"too little parallax (features moved {most_flow:.1f} px)",
                         parallax_px=most_flow, pair_inliers=most_inliers)
@@ -187,6 +196,14 @@ def _reference_pair(tracks: dict[int, dict[int, np.ndarray]], n: int,
                         pair_inliers=most_inliers)
     return _refused(f"too little parallax ({best_parallax:.1f} px < {MIN_PARALLAX_PX:g})",
                     parallax_px=best_parallax, pair_inliers=most_inliers)
+
+
+def _spread(frames: list[int]) -> list[int]:
+    """At most ``MAX_PAIRS_TRIED`` of ``frames``, spread over them, in their order."""
+    if len(frames) <= MAX_PAIRS_TRIED:
+        return frames
+    picks = np.linspace(0, len(frames) - 1, MAX_PAIRS_TRIED).round().astype(int)
+    return [frames[i] for i in sorted(set(picks))]
 
 
 def _compensated_parallax(a: np.ndarray, b: np.ndarray, R: np.ndarray, K: np.ndarray) -> float:
