@@ -57,6 +57,7 @@ RIGS: dict[str, tuple[dict, float, dict, str]] = {
     "px2": ({"camera.pixel_sigma": 2.0}, CAMERA_RATE_HZ, {"pixel_noise": 2.0},
             "2 px feature noise"),
     "tracks30": ({}, CAMERA_RATE_HZ, {"target_per_frame": 30}, "30 tracks per image"),
+    "tracks20": ({}, CAMERA_RATE_HZ, {"target_per_frame": 20}, "20 tracks per image"),
 }
 STARTS = {"rest": flight(), "moving": flight(1.0, 1.0, moving_start=True),
           "slow": flight(0.4, 0.5, moving_start=True)}
