@@ -68,14 +68,16 @@ def test_marginalization_is_the_exact_schur_complement_not_conditioning():
     assert np.abs(conditioned - exact).max() > 1e-2
 
 
-def _pose_chain_backend(cfg, n=6):
+def _pose_chain_backend(cfg, n=6, stamps_s=None):
+    """A chain of n poses, one a second (or at ``stamps_s``), each tied to the one before."""
+    stamps_s = [float(k) for k in range(n)] if stamps_s is None else stamps_s
     backend = FixedLagBackend(cfg)
     noise = gtsam.noiseModel.Isotropic.Sigma(6, 0.1)
     graph = gtsam.NonlinearFactorGraph()
     values = gtsam.Values()
     graph.add(gtsam.PriorFactorPose3(X(0), gtsam.Pose3(), noise))
     values.insert(X(0), gtsam.Pose3())
-    stamps = {X(0): 0.0}
+    stamps = {X(0): stamps_s[0]}
     step = gtsam.Pose3(gtsam.Rot3.Rz(0.1), np.array([1.0, 0.0, 0.0]))
     backend.update(graph, values, stamps, [])
     for k in range(1, n):
@@ -83,7 +85,7 @@ def _pose_chain_backend(cfg, n=6):
         graph.add(gtsam.BetweenFactorPose3(X(k - 1), X(k), step, noise))
         values = gtsam.Values()
         values.insert(X(k), backend.estimate.atPose3(X(k - 1)).compose(step))
-        backend.update(graph, values, {X(k): float(k)}, [])
+        backend.update(graph, values, {X(k): stamps_s[k]}, [])
     return backend, noise
 
 
@@ -130,6 +132,24 @@ def test_a_bound_on_keyframes_shortens_a_window_by_time_only_when_it_is_reached(
     assert window(100.0, 4) == [6, 7, 8, 9]  # the bound
     assert window(2.5, 4) == [7, 8, 9]  # the time, shorter
     assert window(100.0, 0) == list(range(10))
+
+
+def test_a_camera_gap_does_not_count_towards_the_lag():
+    """Keyframes every 0.25 s, then none for 3 s (a camera blackout), then again: the
+    window keeps a lag of seen time, so the keyframes before the gap leave one by one as
+    new ones come, instead of all with the first keyframe after it."""
+    cfg = Config({"backend": "fixed_lag", "fixed_lag.lag_s": 1.0, "zupt.confirm_s": 0.2})
+    before = [0.25 * k for k in range(7)]  # 0 .. 1.5 s
+    for after, expected in (([4.5], [2, 3, 4, 5, 6, 7]), ([4.5, 4.75, 5.0], [4, 5, 6, 7, 8, 9]),
+                            ([4.5, 4.75, 5.0, 5.25, 5.5], [6, 7, 8, 9, 10, 11])):
+        stamps = before + after
+        backend, _ = _pose_chain_backend(cfg, n=len(stamps), stamps_s=stamps)
+        assert sorted(gtsam.Symbol(k).index() for k in backend.window_keys) == expected
+    # an interval within twice keyframe.max_interval_s is not a gap
+    slow = Config({"backend": "fixed_lag", "fixed_lag.lag_s": 2.5,
+                   "keyframe.max_interval_s": 1.0, "zupt.confirm_s": 0.2})
+    backend, _ = _pose_chain_backend(slow, n=6, stamps_s=[0.0, 1.5, 3.0, 4.5, 6.0, 7.5])
+    assert sorted(gtsam.Symbol(k).index() for k in backend.window_keys) == [4, 5]
 
 
 def test_a_bound_on_keyframes_below_the_rest_confirmation_is_refused():

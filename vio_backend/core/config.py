@@ -244,7 +244,9 @@ PARAMETERS: tuple[ParamSpec, ...] = (
        "factor table from growing with every smart-factor update)."),
     # --- Fixed-lag window ---
     _p("fixed_lag.lag_s", 2.0, "Window length [s]: older keyframes are marginalized into the "
-       "prior.", min=0.05, max=600.0),
+       "prior. It counts the time seen: an interval between keyframes longer than 1 s and "
+       "than twice keyframe.max_interval_s (images missing) does not count.",
+       min=0.05, max=600.0),
     _p("fixed_lag.lag_keyframes", 0, "Window length in keyframes; when > 0 it is used instead "
        "of fixed_lag.lag_s.", min=0, max=10000),
     _p("fixed_lag.max_keyframes", 16, "With fixed_lag.lag_s: at most this many keyframes in "

@@ -1,8 +1,8 @@
 """Fixed-lag sliding window with an explicit marginalization prior kept at its first
 linearization point (FEJ).
 
-The window holds the newest keyframes (by time, ``fixed_lag.lag_s``, or by count,
-``fixed_lag.lag_keyframes``). When a keyframe leaves, every factor touching its states is
+The window holds the newest keyframes (by the time seen, ``fixed_lag.lag_s``, or by
+count, ``fixed_lag.lag_keyframes``). When a keyframe leaves, every factor touching its states is
 linearized at the current estimate, the leaving variables are eliminated (the Schur
 complement Λ_rr − Λ_rm Λ_mm⁻¹ Λ_mr of the linearized system), and what remains on the
 connected ("separator") variables becomes a ``LinearContainerFactor``:
@@ -60,6 +60,10 @@ LAMBDA_MAX = 1e7
 # decides the directions nothing else does (a point's depth: σ 0.1 m).
 REGULARIZATION = 1e2
 STATE_CHARS = ("x", "v", "b")
+# An interval between keyframes longer than this [s], and than twice
+# keyframe.max_interval_s, is a camera gap: it does not count towards the lag (the
+# estimator's blind keyframes are those after such an interval).
+BLIND_INTERVAL_S = 1.0
 
 
 @dataclass
@@ -104,6 +108,7 @@ class FixedLagBackend:
         self.lag_s = cfg["fixed_lag.lag_s"]
         self.lag_keyframes = cfg["fixed_lag.lag_keyframes"]
         self.max_keyframes = cfg["fixed_lag.max_keyframes"]
+        self.blind_s = max(BLIND_INTERVAL_S, 2.0 * cfg["keyframe.max_interval_s"])
         self.fej = cfg["fixed_lag.fej"]
         self.fej_all = self.fej and cfg["fixed_lag.fej_states"] == "all"
         self.max_iterations = cfg["fixed_lag.max_iterations"]
@@ -309,15 +314,30 @@ class FixedLagBackend:
 
     # ------------------------------------------------------------------ marginalization
     def _cutoff(self, t_new: float | None = None) -> float:
-        """Stamps before this leave the window (``t_new``: as if a state at it existed)."""
+        """Stamps before this leave the window (``t_new``: as if a state at it existed).
+
+        The lag counts the time seen, not the clock: an interval between two keyframes
+        longer than ``blind_s`` (images missing) does not count towards it. After
+        a camera blackout longer than the lag the keyframe before it would otherwise leave
+        with the first one after it, and the blackout's long IMU factor would be frozen
+        into the prior at the IMU's prediction, before any new track has placed the
+        keyframe; the new tracks then set the scale from that."""
         stamps = sorted(set(self._timestamps.values()) | ({t_new} if t_new is not None else set()))
         if not stamps:
             return -np.inf
         if self.lag_keyframes > 0:
             return stamps[-self.lag_keyframes] if len(stamps) > self.lag_keyframes else -np.inf
+        blind = 0.0  # of the intervals after each stamp, walking back from the newest
+        cutoff = stamps[0]
+        for later, earlier in zip(stamps[:0:-1], stamps[-2::-1]):
+            if later - earlier > self.blind_s:
+                blind += later - earlier
+            if earlier + blind < stamps[-1] - self.lag_s:
+                cutoff = later
+                break
         if 0 < self.max_keyframes < len(stamps):
-            return max(stamps[-1] - self.lag_s, stamps[-self.max_keyframes])
-        return stamps[-1] - self.lag_s
+            return max(cutoff, stamps[-self.max_keyframes])
+        return cutoff
 
     def leaving_keys(self, t_new: float) -> list[int]:
         """Keys the next update, whose newest stamp is ``t_new``, will marginalize."""
