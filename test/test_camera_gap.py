@@ -1,16 +1,20 @@
 """Images missing for over a second (a camera blackout, a stalled front-end): the keyframe
 after the gap is predicted by the IMU alone, so it is solved to convergence before the
-post-solve gate judges its observations, and the gap is counted."""
+post-solve gate judges its observations, and the gap is counted; the fixed lag's window
+does not count it towards its lag."""
 import gtsam
 import numpy as np
 import pytest
 
 from vio_backend.core import estimator as estimator_module
+from vio_backend.core import fixed_lag_backend
 from vio_backend.core.config import Config
 from vio_backend.core.estimator import Estimator
 from vio_backend.core.fixed_lag_backend import FixedLagBackend
 from vio_backend.core.isam2_backend import Isam2Backend
 from vio_backend.core.types import ImuSample, TrackingState
+from vio_backend.eval.metrics import ate
+from vio_backend.replay import trajectory_of
 from vio_backend.sim import feed
 from vio_backend.sim.bag_maker import synthetic_recording
 from vio_backend.sim.features import TrackParams
@@ -79,3 +83,31 @@ def test_one_more_step_after_the_gap_barely_moves_the_keyframe(recording, monkey
     run_without_images(Config(), recording, 1.5)
     print(f"a further step after the gap moved the keyframe by {1e3 * moved[0]:.3f} mm")
     assert moved and moved[0] < 2e-4
+
+
+def test_a_blackout_longer_than_the_window_keeps_the_scale(monkeypatch):
+    """A 3 s blackout, longer than the fixed lag's 2 s window: the window counts the time
+    seen, so the keyframes before the gap stay until the new tracks have placed the ones
+    after it. When the lag counted the clock, the keyframe before the gap left with the
+    first one after it, the blackout's IMU factor was frozen into the prior at the IMU's
+    prediction, and the new tracks took their scale from it (0.65 m ATE on this flight;
+    0.022 m without the blackout)."""
+    recording = synthetic_recording(Config(), TrackParams(), seed=1, duration_s=30.0)
+    t0 = int(recording.imu_t_ns[0])
+    lo, hi = t0 + 18 * 10**9, t0 + 21 * 10**9
+
+    def blackout(event):
+        return not isinstance(event, ImuSample) and lo <= event.t_ns < hi
+
+    def run() -> float:
+        estimator = Estimator(Config())
+        outputs = feed.run(estimator, recording, skip=blackout)
+        assert estimator.stats.camera_gaps == 1 and estimator.stats.resets == 0
+        assert estimator.state == TrackingState.TRACKING
+        return ate(trajectory_of(outputs), recording.groundtruth).rmse_m
+
+    seen = run()
+    print(f"ATE with a 3 s blackout: {seen:.4f} m")
+    assert seen < 0.05
+    monkeypatch.setattr(fixed_lag_backend, "BLIND_INTERVAL_S", np.inf)  # the clock's lag
+    assert run() > 0.2
