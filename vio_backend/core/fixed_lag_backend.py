@@ -2,8 +2,8 @@
 linearization point (FEJ).
 
 The window holds the newest keyframes (by the time seen, ``fixed_lag.lag_s``, or by
-count, ``fixed_lag.lag_keyframes``). When a keyframe leaves, every factor touching its states is
-linearized at the current estimate, the leaving variables are eliminated (the Schur
+count, ``fixed_lag.lag_keyframes``). When a keyframe leaves, every factor touching its
+states is linearized at the current estimate, the leaving variables are eliminated (the Schur
 complement Λ_rr − Λ_rm Λ_mm⁻¹ Λ_mr of the linearized system), and what remains on the
 connected ("separator") variables becomes a ``LinearContainerFactor``:
 
