@@ -61,8 +61,8 @@ def test_sparse_tracks_start_in_motion(seed, tracks):
     a PnP gate at the pixel noise refused every window (the run waited for a rest that
     never came). With 20 tracks, few of which live from one frame to a frame 1 s later,
     no pair shared the 20 tracks once asked, and a frame rarely saw 10 of the pair's
-    points (two of these flights never started in 40 s, one after 10.5 s). The start
-    comes later than with 100 tracks, but from the data."""
+    points: none of the three 20-track flights started. The start comes later than with
+    100 tracks, but from the data."""
     recording = synthetic_recording(CFG, TrackParams(target_per_frame=tracks), seed,
                                     duration_s=16.0, spec=flight(moving_start=True))
     estimator = Estimator(CFG)
