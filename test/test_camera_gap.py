@@ -109,5 +109,5 @@ def test_a_blackout_longer_than_the_window_keeps_the_scale(monkeypatch):
     seen = run()
     print(f"ATE with a 3 s blackout: {seen:.4f} m")
     assert seen < 0.05
-    monkeypatch.setattr(fixed_lag_backend, "BLIND_INTERVAL_S", np.inf)  # the clock's lag
+    monkeypatch.setattr(fixed_lag_backend, "BLIND_INTERVAL_NS", np.inf)  # the clock's lag
     assert run() > 0.2

@@ -31,7 +31,7 @@ from . import dynamic_init
 from .config import Config
 from .effort import Effort, effort_levels
 from .isam2_backend import Isam2Backend, SolverError
-from .keyframes import KeyframeDecision, KeyframePolicy
+from .keyframes import BLIND_INTERVAL_NS, KeyframeDecision, KeyframePolicy
 from .imu_buffer import ImuBuffer
 from .preintegration import bridge_params, make_params, preintegrate
 from .propagation import ImuPropagator
@@ -42,16 +42,9 @@ from .types import (EstimatorStats, FeatureFrame, ImuSample, InitInfo, NavEstima
                     TrackingState)
 
 # Extra solver iterations for a keyframe whose prediction can be far off: across an IMU
-# gap (metres after 1 s) or a camera gap (below). One Gauss-Newton step from it leaves
-# the next few keyframes off.
+# gap (metres after 1 s) or a camera gap (keyframes.BLIND_INTERVAL_NS). One Gauss-Newton
+# step from it leaves the next few keyframes off.
 BRIDGE_ITERATIONS = 4
-# A keyframe this long after the one before it (images missing: a camera blackout, a
-# stalled front-end) is predicted by the IMU alone, centimetres off after a second of
-# flight: it is solved to convergence before the post-solve gate, as an IMU gap's is.
-# (Its observations are still gated on the prediction: without that gate the first
-# solve took what a drifted pose made of the surviving tracks, and on one of the twelve
-# blackouts measured the scale ran away.)
-BLIND_INTERVAL_NS = 1_000_000_000
 # After a recovery the state reads RECOVERING for this many keyframes.
 RECOVERY_KEYFRAMES = 5
 # Without any smart factor in the graph for this long, the estimate is IMU-only: LOST.
@@ -458,6 +451,11 @@ class Estimator:
         changes = self.vision.changes(self._backend, k, frame.t_ns, ended, pose_k,
                                       factors, values, stamps, lower_parallax)
 
+        # after a camera gap the keyframe is predicted by the IMU alone, centimetres off
+        # after a second of flight: it is solved to convergence before the post-solve
+        # gate, as an IMU gap's is (its observations are still gated on the prediction:
+        # without that gate the first solve took what a drifted pose made of the
+        # surviving tracks, and on one of the twelve blackouts measured the scale ran away)
         blind = not bridged and frame.t_ns - last.t_ns > BLIND_INTERVAL_NS
         self.stats.camera_gaps += int(blind)
         solve_start = time.perf_counter()

@@ -48,6 +48,7 @@ import numpy as np
 
 from .config import Config
 from .isam2_backend import solver_errors
+from .keyframes import BLIND_INTERVAL_NS
 from .keys import symbol_chr
 
 # Damping [information units]: a pose seen by a hundred tracks at 1 px has information
@@ -60,10 +61,6 @@ LAMBDA_MAX = 1e7
 # decides the directions nothing else does (a point's depth: σ 0.1 m).
 REGULARIZATION = 1e2
 STATE_CHARS = ("x", "v", "b")
-# An interval between keyframes longer than this [s], and than twice
-# keyframe.max_interval_s, is a camera gap: it does not count towards the lag (the
-# estimator's blind keyframes are those after such an interval).
-BLIND_INTERVAL_S = 1.0
 
 
 @dataclass
@@ -108,7 +105,8 @@ class FixedLagBackend:
         self.lag_s = cfg["fixed_lag.lag_s"]
         self.lag_keyframes = cfg["fixed_lag.lag_keyframes"]
         self.max_keyframes = cfg["fixed_lag.max_keyframes"]
-        self.blind_s = max(BLIND_INTERVAL_S, 2.0 * cfg["keyframe.max_interval_s"])
+        # an interval longer than this [s] is a camera gap, not counted towards the lag
+        self.blind_s = max(BLIND_INTERVAL_NS / 1e9, 2.0 * cfg["keyframe.max_interval_s"])
         self.fej = cfg["fixed_lag.fej"]
         self.fej_all = self.fej and cfg["fixed_lag.fej_states"] == "all"
         self.max_iterations = cfg["fixed_lag.max_iterations"]

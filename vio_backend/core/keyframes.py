@@ -13,6 +13,10 @@ import numpy as np
 from .config import Config
 from .types import FeatureFrame
 
+# A keyframe this long after the one before it follows a camera gap (images missing: a
+# blackout, a stalled front-end): the estimator solves it to convergence, and the fixed
+# lag does not count the gap towards its window.
+BLIND_INTERVAL_NS = 1_000_000_000
 
 @dataclass(frozen=True)
 class KeyframeDecision:
