@@ -54,6 +54,7 @@ vio_backend:
       - 752.0
       - 480.0
       pixel_sigma: 1.0
+      time_shift_s: 0.0
     cameras:
       count: 2
     camera1:

@@ -20,6 +20,7 @@ def test_shipped_euroc_yaml_holds_every_parameter():
     ("backend", "ekf", "unknown value 'ekf'"),
     ("camera.intrinsics", [458.0, 457.0, 367.0], "expected 4 numbers"),
     ("camera.pixel_sigma", "one", "expected a number"),
+    ("camera.time_shift_s", 0.5, "must be <= 0.2"),
     ("tracks.max_features", 10.5, "expected an integer"),
     ("frames.publish_tf", 1, "expected true or false"),
     ("imu.gravity", float("nan"), "must be finite"),

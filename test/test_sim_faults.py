@@ -189,6 +189,19 @@ def test_camera_blackout_removes_feature_messages_only(stream):
     assert len(of_topic(faulty, "/cam0/camera_info")) == 81
 
 
+def test_camera_time_shift_moves_the_camera_stamps_only(stream):
+    faulty, (record,) = inject(stream, "camera-time-shift:ms=12.5")
+    assert record["messages"] == 81 and record["shift_ns"] == 12_500_000
+    for topic in ("/cam0/features", "/cam0/camera_info"):
+        before, after = of_topic(stream, topic), of_topic(faulty, topic)
+        assert [stamp_of(a) for a in after] == [stamp_of(b) - 12_500_000 for b in before]
+        assert [a.log_ns for a in after] == [b.log_ns for b in before]
+        assert all(m.features_from_msg(a.msg).frame.ids.tolist()
+                   == m.features_from_msg(b.msg).frame.ids.tolist()
+                   for a, b in zip(before, after) if topic == "/cam0/features")
+    assert of_topic(faulty, "/imu0") == of_topic(stream, "/imu0")
+
+
 def test_outliers_move_features_to_random_pixels_consistently(stream):
     faulty, (record,) = inject(stream, "outliers:fraction=0.1")
     camera = CameraModel.from_config(CFG)

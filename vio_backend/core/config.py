@@ -116,6 +116,9 @@ PARAMETERS: tuple[ParamSpec, ...] = (
        "Distortion coefficients (radtan k1 k2 p1 p2; equidistant k1..k4).", length=4),
     _p("camera.resolution", [752.0, 480.0], "Image width, height [px].", length=2),
     _p("camera.pixel_sigma", 1.0, "Feature measurement noise [px].", min=1e-3, max=100.0),
+    _p("camera.time_shift_s", 0.0, "Camera clock against the IMU's: an image stamped t_cam "
+       "was taken at IMU time t_cam + this (Kalibr's timeshift_cam_imu; one value for a "
+       "stereo pair) [s].", min=-0.2, max=0.2),
     _p("cameras.count", 1, "Cameras of the rig the estimator uses: 1 (cam0, camera.*) or 2 "
        "(stereo: cam0 and cam1, camera1.*). Feature rows of other cameras are left out. "
        "A track seen by both cameras of one keyframe triangulates from that keyframe.",

@@ -145,6 +145,8 @@ class Estimator:
         self._motion_reason = ""
         self.init_info: InitInfo | None = None  # how the running graph was started
         self._reorder_ns = int(cfg["imu.reorder_window_s"] * 1e9)
+        # images are placed on the IMU's clock: everything after this works in IMU time
+        self._time_shift_ns = round(cfg["camera.time_shift_s"] * 1e9)
         gyro_var = (cfg["imu.noise_inflation"] * cfg["imu.gyroscope_noise_density"]) ** 2
         self._gyro_rate_var = gyro_var * cfg["imu.rate_hz"]
 
@@ -155,13 +157,16 @@ class Estimator:
         return self._drain()
 
     def add_features(self, frame: FeatureFrame) -> list[KeyframeOutput]:
-        """Queue one image's tracks; it is processed once the IMU covers its stamp.
+        """Queue one image's tracks; it is processed once the IMU covers its stamp, which
+        is first put on the IMU's clock (``camera.time_shift_s``).
 
         The rows of the cameras the rig uses (``cameras.count``) are kept, one per track
         and camera. The vision factors take every camera's rows; what looks at motion in
         the image (rest, keyframe choice, the start in motion, relocalization) takes cam0's.
         """
         self.stats.frames += 1
+        if self._time_shift_ns:
+            frame = replace(frame, t_ns=frame.t_ns + self._time_shift_ns)
         frame, refused = frame.of_cameras(self.cfg["cameras.count"])
         self.stats.features_refused += refused
         if self._pending and frame.t_ns <= self._pending[-1].t_ns:

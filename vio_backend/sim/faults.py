@@ -32,7 +32,8 @@ from typing import Any, Callable
 import numpy as np
 
 from ..core.camera import CameraModel
-from ..io.messages import VINS_FUSION_ORDER, VINS_MONO_ORDER, MessageTypes, stamp_to_ns
+from ..io.messages import (VINS_FUSION_ORDER, VINS_MONO_ORDER, MessageTypes,
+                           ns_to_stamp_fields, stamp_to_ns)
 from .bag_maker import StreamMessage
 
 NS_PER_S = 10**9
@@ -329,6 +330,28 @@ def _frame_drop(stream: list[StreamMessage], params: dict[str, Any], ctx: FaultC
                             replace=False).tolist()) if candidates else set()
     return [item for i, item in enumerate(stream) if i not in chosen], {
         "messages": len(chosen), "of": len(candidates)}
+
+
+def _camera_time_shift(stream: list[StreamMessage], params: dict[str, Any],
+                       ctx: FaultContext, rng: np.random.Generator
+                       ) -> tuple[list[StreamMessage], dict[str, Any]]:
+    """The camera's messages (features and camera info) stamped by a clock ``ms`` behind
+    the IMU's: each stamp is the exposure time less ``ms``, so t_imu = t_cam + ms
+    (Kalibr's ``timeshift_cam_imu``; negative: ahead). Log times stay: the messages
+    arrive when they did."""
+    shift = round(params["ms"] * 1e6)
+    stream = list(stream)
+    shifted = 0
+    for i, item in enumerate(stream):
+        if item.topic != TOPIC_FEATURES and not item.topic.endswith("/camera_info"):
+            continue
+        msg = item.msg
+        sec, nanosec = ns_to_stamp_fields(stamp_to_ns(msg.header.stamp) - shift)
+        stamp = replace(msg.header.stamp, sec=sec, nanosec=nanosec)
+        stream[i] = stream[i]._replace(msg=replace(msg, header=replace(msg.header,
+                                                                        stamp=stamp)))
+        shifted += item.topic == TOPIC_FEATURES
+    return stream, {"messages": shifted, "shift_ns": shift}
 
 
 def _outliers(stream: list[StreamMessage], params: dict[str, Any], ctx: FaultContext,
@@ -714,6 +737,9 @@ KINDS: dict[str, _Kind] = {
                              "only that camera's rows removed", _camera_blackout),
     "frame-drop": _Kind({"fraction": 0.1, **_WINDOW}, (),
                         "a fraction of the feature messages dropped", _frame_drop),
+    "camera-time-shift": _Kind({"ms": 20.0}, (),
+                               "feature stamps ms behind the IMU's clock (t_imu = t_cam + ms)",
+                               _camera_time_shift),
     "outliers": _Kind({"fraction": 0.1, **_WINDOW}, (),
                       "a fraction of the features measured at a random pixel", _outliers),
     "wrong-associations": _Kind({"fraction": 0.05, **_WINDOW}, (),
