@@ -3,17 +3,18 @@ camera clock behind the IMU's are placed on the IMU's clock before anything else
 known shift costs nothing and an ignored one costs the run's accuracy."""
 from __future__ import annotations
 
+import argparse
 from dataclasses import replace
 
 import numpy as np
 import pytest
 
-from vio_backend.core.config import Config
+from vio_backend.core.config import Config, load_config
 from vio_backend.core.estimator import Estimator, KeyframeOutput
 from vio_backend.core.types import FeatureFrame, ImuSample
 from vio_backend.eval.metrics import ate
-from vio_backend.replay import trajectory_of
-from vio_backend.sim import feed
+from vio_backend.replay import run_replay, trajectory_of
+from vio_backend.sim import command, feed
 from vio_backend.sim.bag_maker import Recording, synthetic_recording
 from vio_backend.sim.features import TrackParams
 
@@ -53,3 +54,24 @@ def test_an_ignored_time_shift_costs_accuracy(recording):
     ignored = ate(trajectory_of(run(recording, SHIFT_NS, 0.0)), recording.groundtruth).rmse_m
     assert clean < 0.04
     assert ignored > 2.0 * clean
+
+
+def test_a_bag_with_a_shifted_camera_clock_replays_on_one_clock(tmp_path):
+    """End to end: ``simulate --fault camera-time-shift`` writes the shifted stamps,
+    ``replay`` with the shift given reads them back onto the IMU's clock."""
+    parser = argparse.ArgumentParser()
+    command.add_arguments(parser)
+    bags = {}
+    for name, faults in (("clean", []), ("shifted", ["--fault", "camera-time-shift:ms=25"])):
+        bags[name] = tmp_path / name
+        assert command.run(parser.parse_args([str(bags[name]), "--synthetic", "--duration",
+                                              "12", "--seed", "3", *faults])) == 0
+    clean = run_replay(bags["clean"], tmp_path / "clean_out", load_config(), stream=None)
+    given = run_replay(bags["shifted"], tmp_path / "given_out",
+                       load_config(None, {"camera.time_shift_s": 0.025}), stream=None)
+    ignored = run_replay(bags["shifted"], tmp_path / "ignored_out", load_config(), stream=None)
+    assert given.metrics["num_keyframes"] == clean.metrics["num_keyframes"] > 30
+    assert given.metrics["ate_rmse_m"] == pytest.approx(clean.metrics["ate_rmse_m"], rel=1e-9)
+    assert (tmp_path / "given_out" / "trajectory.tum").read_text() == (
+        tmp_path / "clean_out" / "trajectory.tum").read_text()
+    assert ignored.metrics["ate_rmse_m"] > 1.5 * clean.metrics["ate_rmse_m"]
