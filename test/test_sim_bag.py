@@ -16,6 +16,7 @@ from vio_backend.core.config import Config, render_yaml
 from vio_backend.io import euroc
 from vio_backend.io import messages as m
 from vio_backend.io.bag import bag_summary, read_messages
+from vio_backend.io.groundtruth import read_trajectory
 from vio_backend.sim import command
 from vio_backend.sim.bag_maker import TOPICS
 
@@ -97,6 +98,23 @@ def test_euroc_segment(tmp_path: Path) -> None:
     assert all(len(f) == 120 for f in frames)
 
 
+def test_euroc_with_another_truth(tmp_path: Path) -> None:
+    """--groundtruth: V1_01's vicon2gt re-estimate (20 Hz, full state) instead of the
+    sequence's own truth, for the tracks and the /groundtruth topic."""
+    folder = euroc_sequence("V1_01_easy")
+    vicon2gt = folder / "extra" / "groundtruth_vicon2gt_openvins.csv"
+    out = tmp_path / "v101"
+    assert simulate([str(out), "--euroc", str(folder), "--groundtruth", str(vicon2gt),
+                     "--start-offset", "10", "--duration", "3", "--seed", "1"]) == 0
+    truth = read_trajectory(vicon2gt)
+    written = [x for x in read_messages(out, ["/groundtruth"])]
+    assert 59 <= len(written) <= 61  # 20 Hz, not the 200 Hz of state_groundtruth_estimate0
+    pose = m.posestamped_to_pose(written[0].msg)
+    k = int(np.searchsorted(truth.t_ns, pose.t_ns))
+    assert truth.t_ns[k] == pose.t_ns
+    np.testing.assert_allclose(pose.position, truth.positions[k], atol=1e-9)
+
+
 def test_corridor_flight(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
     """--corridor cruises along world x, and the corridor around the path keeps features
     in view to the end (a room would be left after a few seconds)."""
@@ -134,6 +152,7 @@ def test_camera_and_imu_rates(tmp_path: Path, capsys: pytest.CaptureFixture) -> 
     (["--synthetic", "--corridor", "0"], "--corridor must be > 0 m/s, got 0.0"),
     (["--synthetic", "--camera-rate", "0"], "camera rate must be > 0 Hz and at most the IMU's"),
     (["--euroc", "x", "--camera-rate", "30"], "--camera-rate needs --synthetic"),
+    (["--synthetic", "--groundtruth", "gt.csv"], "--groundtruth needs --euroc"),
 ])
 def test_bad_input(tmp_path: Path, capsys: pytest.CaptureFixture, argv: list[str],
                    reason: str) -> None:

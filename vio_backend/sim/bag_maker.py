@@ -35,7 +35,7 @@ from ..core.types import ImuSample
 from ..io import euroc
 from ..io import messages as msgs
 from ..io.bag import BagError, BagWriter, bag_summary, read_logged
-from ..io.groundtruth import Trajectory
+from ..io.groundtruth import Trajectory, read_trajectory
 from .features import StereoParams, SyntheticFrame, TrackParams, add_cam1, synthesize_tracks
 from .imu import DEFAULT_ACC_BIAS, DEFAULT_GYRO_BIAS, ImuNoise, synthesize_imu
 from .landmarks import corridor_landmarks, room_landmarks, surrounding_landmarks
@@ -112,7 +112,8 @@ def euroc_recording(folder: str | Path, cfg: Any, params: TrackParams, seed: int
                     start_offset_s: float = 0.0, duration_s: float | None = None,
                     landmark_density_per_m2: float = 6.0, *,
                     stereo: StereoParams | None = None,
-                    imu_from_groundtruth: bool = False) -> Recording:
+                    imu_from_groundtruth: bool = False,
+                    groundtruth: str | Path | None = None) -> Recording:
     """Real IMU and ground truth of an EuRoC sequence, with synthesized tracks.
 
     The segment starts ``start_offset_s`` after the first ground-truth pose and lasts
@@ -123,9 +124,12 @@ def euroc_recording(folder: str | Path, cfg: Any, params: TrackParams, seed: int
     with an IMU synthesized from it as for a synthetic flight (noise and biases as
     ``synthetic_recording``'s), for sequences that come without imu0 data; the ground
     truth is then the fit, whose span leaves out the recording's first and last 0.5 s
-    (``start_offset_s`` counts from the fit's first pose).
+    (``start_offset_s`` counts from the fit's first pose). ``groundtruth``: another truth
+    of the same flight (a TUM, EuRoC or vicon2gt file) to make the tracks from and to
+    write, instead of the sequence's ``state_groundtruth_estimate0``.
     """
-    gt = euroc.read_groundtruth(folder)
+    gt = (read_trajectory(groundtruth) if groundtruth is not None
+          else euroc.read_groundtruth(folder))
     if imu_from_groundtruth:
         gt, t_imu, gyro, acc = _imu_from_motion(gt, cfg, seed)
     else:

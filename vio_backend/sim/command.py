@@ -89,6 +89,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="EuRoC: synthesize the IMU (noise and biases as --synthetic) "
                              "from the recorded flight's motion, fitted to its ground truth, "
                              "instead of reading imu0 (for sequences that have none)")
+    parser.add_argument("--groundtruth", type=Path, metavar="FILE",
+                        help="EuRoC: another truth of the flight (TUM, EuRoC or vicon2gt "
+                             "file) to synthesize the tracks from and to write, instead of "
+                             "state_groundtruth_estimate0 (V1_01's vicon2gt re-estimate)")
     parser.add_argument("--imu-noise", action=argparse.BooleanOptionalAction, default=True,
                         help="synthetic: IMU white noise and bias random walk (default on)")
     parser.add_argument("--gyro-bias", type=float, nargs=3, default=DEFAULT_GYRO_BIAS,
@@ -148,7 +152,8 @@ def _record(args: argparse.Namespace, cfg: object, params: TrackParams,
     if args.euroc is not None:
         return euroc_recording(args.euroc, cfg, params, args.seed, args.start_offset,
                                args.duration, stereo=stereo,
-                               imu_from_groundtruth=args.imu_from_groundtruth)
+                               imu_from_groundtruth=args.imu_from_groundtruth,
+                               groundtruth=args.groundtruth)
     if args.imu_from_groundtruth:
         raise ValueError("--imu-from-groundtruth needs --euroc")
     if args.moving_start and args.static_start != MotionSpec().static_s:
@@ -183,6 +188,8 @@ def _source(args: argparse.Namespace, cfg: Config
             ) -> tuple[dict[str, str], list[StreamMessage], Recording | Cam1Summary | None]:
     """Topics and messages of the requested source (and the recording behind them, or for
     a bag given cam1 rows what was added)."""
+    if args.groundtruth is not None and args.euroc is None:
+        raise ValueError("--groundtruth needs --euroc")
     if args.camera_rate is not None and not args.synthetic:
         raise ValueError("--camera-rate needs --synthetic (EuRoC images and a bag's keep "
                          "their stamps)")
