@@ -1,0 +1,107 @@
+"""The camera's pose on the rig as the estimator is told it (``camera.T_BC``) against the
+one the images were made with: the ATE of flights run with an extrinsic that is off by a
+rotation or a translation, against the same flight run with the true one.
+
+    python benchmarks/extrinsics.py [--seeds 1 2 3] [--euroc-seeds 1]
+                                    [--rotations-deg 0.5 1 2] [--translations-cm 1 2 5]
+                                    [--backend fixed_lag] [--workers 2] [--json out.json]
+
+Flights: synthetic room flights of 30 s, and 60 s of the real-IMU MH_01 sequence from
+20 s in (shared/data, synthesized tracks). The rotation error turns the camera about a
+horizontal axis of the body, (1, 1, 0)/√2; the translation error moves it along
+(1, −1, 1)/√3. Kalibr's calibrations are good to about 0.1° and a few millimetres; a
+camera measured by hand is often a degree and a centimetre or two off.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import sys
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+
+import numpy as np
+
+from vio_backend.core.config import Config
+from vio_backend.core.estimator import Estimator
+from vio_backend.core.geometry import so3_exp
+from vio_backend.eval.metrics import ate
+from vio_backend.replay import trajectory_of
+from vio_backend.sim import feed
+from vio_backend.sim.bag_maker import Recording, euroc_recording, synthetic_recording
+from vio_backend.sim.features import TrackParams
+
+EUROC = Path(__file__).resolve().parents[2] / "shared" / "data" / "euroc"
+ROTATION_AXIS = np.array([1.0, 1.0, 0.0]) / np.sqrt(2.0)
+TRANSLATION_AXIS = np.array([1.0, -1.0, 1.0]) / np.sqrt(3.0)
+
+
+def recording_of(kind: str, seed: int) -> Recording:
+    if kind == "synthetic":
+        return synthetic_recording(Config(), TrackParams(), seed, duration_s=30.0)
+    return euroc_recording(EUROC / kind, Config(), TrackParams(), seed=seed,
+                           start_offset_s=20.0, duration_s=60.0)
+
+
+def told(rotation_deg: float, translation_cm: float) -> list[float]:
+    """``camera.T_BC`` off the true one by that rotation and translation."""
+    T = Config().T_BC.copy()
+    T[:3, :3] = so3_exp(ROTATION_AXIS * np.radians(rotation_deg)) @ T[:3, :3]
+    T[:3, 3] += TRANSLATION_AXIS * translation_cm / 100.0
+    return T.ravel().tolist()
+
+
+def run_one(job: tuple[str, int, float, float, str]) -> float | None:
+    """ATE [m] of one flight with the extrinsic off by ``rotation_deg`` and
+    ``translation_cm``."""
+    kind, seed, rotation_deg, translation_cm, backend = job
+    recording = recording_of(kind, seed)
+    estimator = Estimator(Config({"backend": backend,
+                                  "camera.T_BC": told(rotation_deg, translation_cm)}))
+    outputs = feed.run(estimator, recording)
+    if not outputs:
+        return None
+    return ate(trajectory_of(outputs), recording.groundtruth).rmse_m
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--seeds", type=int, nargs="+", default=[1, 2, 3])
+    parser.add_argument("--euroc-seeds", type=int, nargs="*", default=[1])
+    parser.add_argument("--rotations-deg", type=float, nargs="+", default=[0.5, 1.0, 2.0])
+    parser.add_argument("--translations-cm", type=float, nargs="+", default=[1.0, 2.0, 5.0])
+    parser.add_argument("--backend", default="fixed_lag", choices=("fixed_lag", "isam2"))
+    parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--json")
+    args = parser.parse_args()
+    flights = [("synthetic", s) for s in args.seeds]
+    flights += [("MH_01_easy", s) for s in args.euroc_seeds]
+    errors = [(0.0, 0.0)] + [(r, 0.0) for r in args.rotations_deg] + [
+        (0.0, t) for t in args.translations_cm]
+    jobs = [(kind, seed, r, t, args.backend) for kind, seed in flights for r, t in errors]
+    with ProcessPoolExecutor(args.workers) as pool:
+        results = dict(zip(jobs, pool.map(run_one, jobs)))
+    print("| flights | extrinsic error | ATE min – max [m] | × true extrinsic: min – median – max |")
+    print("|---|---|---|---|")
+    for kind in dict.fromkeys(kind for kind, _ in flights):
+        for r, t in errors:
+            runs = [(job, a) for job, a in results.items()
+                    if job[0] == kind and job[2] == r and job[3] == t]
+            ates = [a for _, a in runs if a is not None]
+            ratios = [a / results[(job[0], job[1], 0.0, 0.0, args.backend)]
+                      for job, a in runs if a is not None]
+            label = "none" if r == t == 0 else (f"{r:g}°" if r else f"{t:g} cm")
+            lost = len(runs) - len(ates)
+            print(f"| {kind} | {label} | {min(ates):.3f} – {max(ates):.3f} | "
+                  f"{min(ratios):.2f} – {statistics.median(ratios):.2f} – {max(ratios):.2f}"
+                  f"{f' ({lost} never started)' if lost else ''} |")
+    if args.json:
+        Path(args.json).write_text(json.dumps(
+            [{"flight": j[0], "seed": j[1], "rotation_deg": j[2], "translation_cm": j[3],
+              "backend": j[4], "ate_m": a} for j, a in results.items()], indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
