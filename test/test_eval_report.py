@@ -134,3 +134,13 @@ def test_summary_of_a_run_without_ground_truth() -> None:
     assert "ATE  n/a" in summary and "RPE  n/a" in summary
     assert "2.0x real time" in summary and "p50 n/a" in summary
     assert "note: no ground truth" in summary
+
+
+def test_summary_gives_the_extrinsic_check_once_judged() -> None:
+    def summary(check: str) -> str:
+        return format_summary(build_metrics(
+            num_keyframes=3, wall_time_s=2.0, bag_duration_s=4.0, keyframe_update_ms=[],
+            final_state={"estimator": {"extrinsic_check": check}}))
+    assert "extrinsic:" not in summary("")
+    assert "extrinsic: camera.T_BC's rotation agrees" in summary(
+        "camera.T_BC's rotation agrees with the images and the gyro (0.35 deg)")

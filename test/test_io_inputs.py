@@ -13,6 +13,7 @@ import pytest
 
 from vio_backend.core.camera import CameraModel
 from vio_backend.core.config import Config
+from vio_backend.core.extrinsic_check import ExtrinsicCheck
 from vio_backend.io import messages as m
 from vio_backend.io.bag import BagWriter, read_messages
 from vio_backend.io.inputs import InputAdapter
@@ -40,7 +41,8 @@ def camera_info() -> Any:
 def recording_adapter(cfg: Config, **kw: Any) -> tuple[InputAdapter, list]:
     """An adapter whose estimator only records the frames it is given."""
     frames: list = []
-    estimator = SimpleNamespace(cfg=cfg, add_features=lambda f: frames.append(f) or [])
+    estimator = SimpleNamespace(cfg=cfg, add_features=lambda f: frames.append(f) or [],
+                                extrinsic_check=ExtrinsicCheck(cfg.T_BC[:3, :3]))
     warnings: list[str] = []
     adapter = InputAdapter(estimator, warn=warnings.append, **kw)  # type: ignore[arg-type]
     adapter.warnings = warnings  # type: ignore[attr-defined]

@@ -16,6 +16,7 @@ from rosbags.typesys import Stores, get_typestore
 
 from vio_backend.core.camera import CameraModel
 from vio_backend.core.config import Config, load_config
+from vio_backend.core.extrinsic_check import ExtrinsicCheck
 from vio_backend.io import messages as m
 from vio_backend.io.inputs import NO_CAM1_WARN_AFTER, InputAdapter, camera_info_topic
 
@@ -77,7 +78,8 @@ def cloud(layout: str, ids: np.ndarray, cams: np.ndarray, points: np.ndarray,
 def recording_adapter(cfg: Config) -> tuple[InputAdapter, list, list[str]]:
     """An adapter whose estimator only records the frames it is handed."""
     frames: list = []
-    estimator = SimpleNamespace(cfg=cfg, add_features=lambda f: frames.append(f) or [])
+    estimator = SimpleNamespace(cfg=cfg, add_features=lambda f: frames.append(f) or [],
+                                extrinsic_check=ExtrinsicCheck(cfg.T_BC[:3, :3]))
     warnings: list[str] = []
     adapter = InputAdapter(estimator, warn=warnings.append)  # type: ignore[arg-type]
     return adapter, frames, warnings

@@ -164,6 +164,8 @@ def test_diagnostics_content(run):
     assert int(values["tracks_low_parallax"]) == est.stats.tracks_low_parallax
     assert int(values["features_duplicate"]) == est.stats.features_duplicate
     assert int(values["solves_regularized"]) == est.stats.solves_regularized
+    assert values["extrinsic_check"] == (est.stats.extrinsic_check or
+                                         "not judged yet (the rig has not turned enough)")
     for key in ("solver_failures", "imu_refused", "features_dropped",
                 "middleware_messages_lost", "imu_out_of_order_dropped"):
         assert key in values

@@ -30,6 +30,7 @@ from gtsam.symbol_shorthand import B, V, X
 from . import dynamic_init
 from .config import Config
 from .effort import Effort, effort_levels
+from .extrinsic_check import ExtrinsicCheck
 from .isam2_backend import Isam2Backend, SolverError
 from .keyframes import BLIND_INTERVAL_NS, KeyframeDecision, KeyframePolicy
 from .imu_buffer import ImuBuffer
@@ -145,6 +146,7 @@ class Estimator:
         self._motion_reason = ""
         self.init_info: InitInfo | None = None  # how the running graph was started
         self._reorder_ns = int(cfg["imu.reorder_window_s"] * 1e9)
+        self.extrinsic_check = ExtrinsicCheck(cfg.T_BC[:3, :3])
         # images are placed on the IMU's clock: everything after this works in IMU time
         self._time_shift_ns = round(cfg["camera.time_shift_s"] * 1e9)
         gyro_var = (cfg["imu.noise_inflation"] * cfg["imu.gyroscope_noise_density"]) ** 2
@@ -235,6 +237,7 @@ class Estimator:
 
     def _process(self, frame: FeatureFrame) -> KeyframeOutput | None:
         cam0 = frame.camera(0)
+        self._check_extrinsic(cam0)
         self.rest.add_frame(cam0)
         self.vision.watch(frame)
         if self._last is None:
@@ -250,6 +253,25 @@ class Estimator:
             self.stats.frames_without_features += 1
             return None  # bridged by the IMU: the next keyframe's factor spans the gap
         return self._add_keyframe(frame, decision)
+
+    def _check_extrinsic(self, cam0: FeatureFrame) -> None:
+        """Hand the image and the gyro since the one before to the extrinsic check, until
+        it has judged (see ``extrinsic_check``)."""
+        check = self.extrinsic_check
+        before = check.last_t_ns
+        if check.verdict is not None:
+            return
+        ts = gyro = None
+        if before is not None and cam0.t_ns > before:
+            try:
+                ts, _, gyro = self.imu.window(before, cam0.t_ns)
+            except (ValueError, LookupError):
+                ts = None
+            if ts is not None and np.diff(ts).max() > self.cfg["imu.max_gap_s"] * 1e9:
+                ts = None  # samples missing: the rotation between the images is not known
+        check.add(cam0, ts, gyro)
+        if check.verdict is not None:
+            self.stats.extrinsic_check = check.verdict.message
 
     def _try_initialize(self, frame: FeatureFrame) -> KeyframeOutput | None:
         """Start the graph at ``frame`` from rest or from motion (``init.mode``; 'auto'

@@ -164,6 +164,7 @@ class EstimatorStats:
     # non-finite point (the input adapter drops these first, so from a host it stays 0)
     features_refused: int = 0
     last_solve_ms: float = 0.0
+    extrinsic_check: str = ""  # the verdict on camera.T_BC's rotation, once judged
     last_error: str = ""
 
 

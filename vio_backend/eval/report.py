@@ -119,7 +119,8 @@ def _num(value: Any, fmt: str, unit: str = "") -> str:
 
 def format_summary(metrics: Mapping[str, Any]) -> str:
     """A few lines for the end of a replay: accuracy, keyframes, speed, update latency,
-    and what the input adapter had to drop or recover from.
+    what the input adapter had to drop or recover from, and the check of the camera's
+    extrinsic rotation once it has judged.
 
     Works on the dictionary from build_metrics or on a metrics.json read back.
     """
@@ -158,5 +159,9 @@ def format_summary(metrics: Mapping[str, Any]) -> str:
             f"reset the estimator), {inputs.get('malformed_feature_messages', 0)} malformed "
             f"feature messages, {inputs.get('features_other_camera', 0)} features of "
             "other cameras dropped")
+    extrinsic = ((metrics.get("final_state") or {}).get("estimator") or {}).get(
+        "extrinsic_check")
+    if extrinsic:
+        lines.append(f"extrinsic: {extrinsic}")
     lines.extend(f"note: {n}" for n in metrics.get("notes", []))
     return "\n".join(lines)

@@ -93,6 +93,7 @@ class InputAdapter:
     _last_warned: dict = field(default_factory=dict)
     _exception_kinds: set = field(default_factory=set)
     _cam1_seen: bool = False
+    _extrinsic_warned: bool = False
 
     def __post_init__(self) -> None:
         cfg = self.estimator.cfg
@@ -188,7 +189,18 @@ class InputAdapter:
                        f"{self.counters.dropped_features} so far")
         frame = self._camera_rows(parsed.frame)
         self._check_stereo_input(frame)
-        return self._guarded(self.estimator.add_features, frame, frame.t_ns)
+        outputs = self._guarded(self.estimator.add_features, frame, frame.t_ns)
+        self._check_extrinsic()
+        return outputs
+
+    def _check_extrinsic(self) -> None:
+        """Warn once when the estimator finds camera.T_BC's rotation at odds with the
+        images and the gyro (``core.extrinsic_check``)."""
+        verdict = self.estimator.extrinsic_check.verdict
+        if verdict is None or verdict.ok or self._extrinsic_warned:
+            return
+        self._extrinsic_warned = True
+        self.warn(verdict.message)
 
     def _check_stereo_input(self, frame: FeatureFrame) -> None:
         """Warn once when a stereo configuration gets no cam1 rows at all: a monocular

@@ -314,6 +314,10 @@ class NodeLogic:
         if silent_s is not None and silent_s > IMU_SILENCE_WARN_S:
             level = max(level, DIAGNOSTIC_WARN)
             message = f"no IMU data for {silent_s:.0f} s; {message}"
+        verdict = est.extrinsic_check.verdict
+        if verdict is not None and not verdict.ok:
+            level = max(level, DIAGNOSTIC_WARN)
+            message = f"{message}; camera.T_BC looks wrong (see extrinsic_check)"
         imu = est.imu.counters
         inputs = self.adapter.counters
         last = self._last_output
@@ -351,6 +355,9 @@ class NodeLogic:
             # keyframes after more than a second without images (predicted by the IMU
             # alone), solved to convergence
             ("camera_gaps", stats.camera_gaps),
+            # camera.T_BC's rotation against the images' and the gyro's turns
+            ("extrinsic_check", stats.extrinsic_check or "not judged yet (the rig has not "
+                                                          "turned enough)"),
             ("imu_messages", inputs.imu_messages),
             ("feature_messages", inputs.feature_messages),
             ("imu_samples_missing", self.gaps.missing),
