@@ -258,9 +258,9 @@ class Estimator:
         """Hand the image and the gyro since the one before to the extrinsic check, until
         it has judged (see ``extrinsic_check``)."""
         check = self.extrinsic_check
-        before = check.last_t_ns
         if check.verdict is not None:
             return
+        before = check.last_t_ns
         ts = gyro = None
         if before is not None and cam0.t_ns > before:
             try:
