@@ -13,6 +13,7 @@ import pytest
 from stereo_layouts import LAYOUTS, SHIFT, stereo_copy, write_stereo_cut
 from vio_backend.core.config import Config
 from vio_backend.core.estimator import Estimator
+from vio_backend.core.extrinsic_check import ExtrinsicCheck
 from vio_backend.core.types import FeatureFrame
 from vio_backend.io.bag import read_messages
 from vio_backend.io.inputs import InputAdapter
@@ -129,7 +130,8 @@ def test_a_frame_needs_one_row_per_feature():
 def test_the_adapter_drops_other_cameras_and_warns_once():
     frames: list[FeatureFrame] = []
     estimator = type("Recorder", (), {"cfg": Config(),
-                                      "add_features": lambda self, f: frames.append(f) or []})()
+                                      "add_features": lambda self, f: frames.append(f) or [],
+                                      "extrinsic_check": ExtrinsicCheck(Config().T_BC[:3, :3])})()
     warnings: list[str] = []
     adapter = InputAdapter(estimator, warn=warnings.append)  # type: ignore[arg-type]
     types = RosbagsTypes()
