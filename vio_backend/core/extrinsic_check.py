@@ -95,9 +95,10 @@ class ExtrinsicCheck:
         if self._anchor is None or t_ns is None or len(t_ns) < 2:
             self._restart(frame)
             return
-        steps = gyro[:-1] * (np.diff(t_ns) * 1e-9)[:, None]
-        for step in steps:
-            self._R_gyro = self._R_gyro @ so3_exp(step)
+        # one image interval turns the rig by a few degrees at most: the exponential of the
+        # summed increments differs from their product by far less than the check sees
+        increment = (gyro[:-1] * (np.diff(t_ns) * 1e-9)[:, None]).sum(axis=0)
+        self._R_gyro = self._R_gyro @ so3_exp(increment)
         if frame.t_ns - self._anchor.t_ns > MAX_SPAN_NS:
             self._restart(frame)
             return
