@@ -128,14 +128,16 @@ def image_rotation(first: FeatureFrame, second: FeatureFrame) -> np.ndarray | No
     try:
         # the threshold in normalized units for a focal length of about 460 px
         E, mask = cv2.findEssentialMat(x0, x1, np.eye(3), cv2.RANSAC, 0.999, RANSAC_PX / 460.0)
-        if E is None or E.shape != (3, 3) or mask is None or int(mask.sum()) < MIN_INLIERS:
+        if E is None or E.shape[0] < 3 or mask is None or int(mask.sum()) < MIN_INLIERS:
             return None
-        inliers, R, _, _ = cv2.recoverPose(E, x0, x1, np.eye(3), mask=mask)
+        R_a, R_b, _ = cv2.decomposeEssentialMat(E[:3])
     except cv2.error:  # a degenerate configuration (all points on a line, repeated)
         return None
-    if inliers < MIN_INLIERS:
-        return None
-    return R.T  # recoverPose's R maps first-camera points into the second: R_C1C0
+    # E gives two rotations, the second turned by 180° about the baseline; a turn of the
+    # few degrees checked here is the smaller one. (recoverPose's cheirality test would
+    # pick it too, but refuses a turn with little translation: its points lie too far.)
+    R = min((R_a, R_b), key=lambda r: np.linalg.norm(so3_log(r)))
+    return R.T  # E's rotation maps first-camera points into the second: R_C1C0
 
 
 def residuals_deg(R_BC: np.ndarray, turns: list[tuple[np.ndarray, np.ndarray, float]]
