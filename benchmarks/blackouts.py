@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import statistics
 import sys
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
@@ -27,20 +26,12 @@ from vio_backend.core.types import ImuSample
 from vio_backend.eval.metrics import ate
 from vio_backend.replay import trajectory_of
 from vio_backend.sim import feed
-from vio_backend.sim.bag_maker import Recording, euroc_recording, synthetic_recording
-from vio_backend.sim.features import TrackParams
 
-EUROC = Path(__file__).resolve().parents[2] / "shared" / "data" / "euroc"
+from flights import ratio_row, recording_of
+
 # flight kind: blackout starts [s from the recording's start]
 PLACEMENTS = {"synthetic": (12.0, 18.0), "MH_01_easy": (20.0, 40.0),
               "V1_01_easy": (20.0, 40.0)}
-
-
-def recording_of(kind: str, seed: int) -> Recording:
-    if kind == "synthetic":
-        return synthetic_recording(Config(), TrackParams(), seed, duration_s=30.0)
-    return euroc_recording(EUROC / kind, Config(), TrackParams(), seed=seed,
-                           start_offset_s=20.0, duration_s=60.0)
 
 
 def run_one(job: tuple[str, int, float, float, str]) -> float | None:
@@ -80,13 +71,8 @@ def main() -> int:
         for d in args.durations:
             runs = [(job, ate_m) for job, ate_m in results.items()
                     if job[0] == kind and job[3] == d]
-            ates = [a for _, a in runs if a is not None]
-            ratios = [a / clean[(job[0], job[1])] for job, a in runs
-                      if a is not None and clean[(job[0], job[1])]]
-            lost = len(runs) - len(ates)
-            print(f"| {kind} | {d:g} s | {min(ates):.3f} – {max(ates):.3f} | "
-                  f"{min(ratios):.2f} – {statistics.median(ratios):.2f} – {max(ratios):.2f}"
-                  f"{f' ({lost} never started)' if lost else ''} |")
+            print(ratio_row(kind, f"{d:g} s", [a for _, a in runs],
+                            [clean[(job[0], job[1])] for job, _ in runs]))
     if args.json:
         Path(args.json).write_text(json.dumps(
             [{"flight": j[0], "seed": j[1], "at_s": j[2], "duration_s": j[3],

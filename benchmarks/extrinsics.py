@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import statistics
 import sys
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
@@ -36,19 +35,13 @@ from vio_backend.core.geometry import so3_exp
 from vio_backend.eval.metrics import ate
 from vio_backend.replay import trajectory_of
 from vio_backend.sim import feed
-from vio_backend.sim.bag_maker import Recording, euroc_recording, synthetic_recording
+from vio_backend.sim.bag_maker import euroc_recording, synthetic_recording
 from vio_backend.sim.features import TrackParams
 
-EUROC = Path(__file__).resolve().parents[2] / "shared" / "data" / "euroc"
+from flights import EUROC, ratio_row, recording_of
+
 ROTATION_AXIS = np.array([1.0, 1.0, 0.0]) / np.sqrt(2.0)
 TRANSLATION_AXIS = np.array([1.0, -1.0, 1.0]) / np.sqrt(3.0)
-
-
-def recording_of(kind: str, seed: int) -> Recording:
-    if kind == "synthetic":
-        return synthetic_recording(Config(), TrackParams(), seed, duration_s=30.0)
-    return euroc_recording(EUROC / kind, Config(), TrackParams(), seed=seed,
-                           start_offset_s=20.0, duration_s=60.0)
 
 
 def told(rotation_deg: float, translation_cm: float) -> list[float]:
@@ -139,14 +132,10 @@ def main() -> int:
         for r, t in errors:
             runs = [(job, a) for job, a in results.items()
                     if job[0] == kind and job[2] == r and job[3] == t]
-            ates = [a for _, a in runs if a is not None]
-            ratios = [a / results[(job[0], job[1], 0.0, 0.0, args.backend)]
-                      for job, a in runs if a is not None]
             label = "none" if r == t == 0 else (f"{r:g}°" if r else f"{t:g} cm")
-            lost = len(runs) - len(ates)
-            print(f"| {kind} | {label} | {min(ates):.3f} – {max(ates):.3f} | "
-                  f"{min(ratios):.2f} – {statistics.median(ratios):.2f} – {max(ratios):.2f}"
-                  f"{f' ({lost} never started)' if lost else ''} |")
+            print(ratio_row(kind, label, [a for _, a in runs],
+                            [results[(job[0], job[1], 0.0, 0.0, args.backend)]
+                             for job, _ in runs]))
     if args.json:
         Path(args.json).write_text(json.dumps(
             [{"flight": j[0], "seed": j[1], "rotation_deg": j[2], "translation_cm": j[3],

@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import statistics
 import sys
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import replace
@@ -27,18 +26,8 @@ from vio_backend.core.types import ImuSample
 from vio_backend.eval.metrics import ate
 from vio_backend.replay import trajectory_of
 from vio_backend.sim import feed
-from vio_backend.sim.bag_maker import Recording, euroc_recording, synthetic_recording
-from vio_backend.sim.features import TrackParams
 
-EUROC = Path(__file__).resolve().parents[2] / "shared" / "data" / "euroc"
-
-
-def recording_of(kind: str, seed: int) -> Recording:
-    if kind == "synthetic":
-        return synthetic_recording(Config(), TrackParams(), seed, duration_s=30.0)
-    return euroc_recording(EUROC / kind, Config(), TrackParams(), seed=seed,
-                           start_offset_s=20.0, duration_s=60.0)
-
+from flights import ratio_row, recording_of
 
 def run_one(job: tuple[str, int, float, bool, str]) -> float | None:
     """ATE [m] of one flight, its images stamped ``shift_ms`` early, the shift given or
@@ -86,14 +75,9 @@ def main() -> int:
         for ms, is_given in rows:
             runs = [(job, a) for job, a in results.items()
                     if job[0] == kind and job[2] == ms and job[3] == is_given]
-            ates = [a for _, a in runs if a is not None]
-            ratios = [a / clean[(job[0], job[1])] for job, a in runs
-                      if a is not None and clean[(job[0], job[1])]]
             label = "none" if ms == 0 else f"{ms:+g} ms, {'given' if is_given else 'ignored'}"
-            lost = len(runs) - len(ates)
-            print(f"| {kind} | {label} | {min(ates):.3f} – {max(ates):.3f} | "
-                  f"{min(ratios):.2f} – {statistics.median(ratios):.2f} – {max(ratios):.2f}"
-                  f"{f' ({lost} never started)' if lost else ''} |")
+            print(ratio_row(kind, label, [a for _, a in runs],
+                            [clean[(job[0], job[1])] for job, _ in runs]))
     if args.json:
         Path(args.json).write_text(json.dumps(
             [{"flight": j[0], "seed": j[1], "shift_ms": j[2], "given": j[3],
