@@ -15,10 +15,8 @@ max) over seeds and placements.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from concurrent.futures import ProcessPoolExecutor
-from pathlib import Path
 
 from vio_backend.core.config import Config
 from vio_backend.core.estimator import Estimator
@@ -27,7 +25,7 @@ from vio_backend.eval.metrics import ate
 from vio_backend.replay import trajectory_of
 from vio_backend.sim import feed
 
-from flights import ratio_row, recording_of
+from flights import ratio_row, recording_of, write_results
 
 # flight kind: blackout starts [s from the recording's start]
 PLACEMENTS = {"synthetic": (12.0, 18.0), "MH_01_easy": (20.0, 40.0),
@@ -74,9 +72,7 @@ def main() -> int:
             print(ratio_row(kind, f"{d:g} s", [a for _, a in runs],
                             [clean[(job[0], job[1])] for job, _ in runs]))
     if args.json:
-        Path(args.json).write_text(json.dumps(
-            [{"flight": j[0], "seed": j[1], "at_s": j[2], "duration_s": j[3],
-              "backend": j[4], "ate_m": a} for j, a in results.items()], indent=2))
+        write_results(args.json, results, ("flight", "seed", "at_s", "duration_s", "backend"))
     return 0
 
 

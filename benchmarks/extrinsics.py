@@ -22,10 +22,8 @@ camera measured by hand is often a degree and a centimetre or two off.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from concurrent.futures import ProcessPoolExecutor
-from pathlib import Path
 
 import numpy as np
 
@@ -38,7 +36,7 @@ from vio_backend.sim import feed
 from vio_backend.sim.bag_maker import euroc_recording, synthetic_recording
 from vio_backend.sim.features import TrackParams
 
-from flights import EUROC, ratio_row, recording_of
+from flights import EUROC, ratio_row, recording_of, write_results
 
 ROTATION_AXIS = np.array([1.0, 1.0, 0.0]) / np.sqrt(2.0)
 TRANSLATION_AXIS = np.array([1.0, -1.0, 1.0]) / np.sqrt(3.0)
@@ -137,9 +135,8 @@ def main() -> int:
                             [results[(job[0], job[1], 0.0, 0.0, args.backend)]
                              for job, _ in runs]))
     if args.json:
-        Path(args.json).write_text(json.dumps(
-            [{"flight": j[0], "seed": j[1], "rotation_deg": j[2], "translation_cm": j[3],
-              "backend": j[4], "ate_m": a} for j, a in results.items()], indent=2))
+        write_results(args.json, results,
+                      ("flight", "seed", "rotation_deg", "translation_cm", "backend"))
     return 0
 
 

@@ -6,8 +6,10 @@ synthesized tracks), 60 s from 20 s in.
 """
 from __future__ import annotations
 
+import json
 import statistics
 from pathlib import Path
+from typing import Any
 
 from vio_backend.core.config import Config
 from vio_backend.sim.bag_maker import Recording, euroc_recording, synthetic_recording
@@ -33,3 +35,10 @@ def ratio_row(kind: str, label: str, ates: list[float | None], clean: list[float
     return (f"| {kind} | {label} | {min(values):.3f} – {max(values):.3f} | "
             f"{min(ratios):.2f} – {statistics.median(ratios):.2f} – {max(ratios):.2f}"
             f"{f' ({lost} never started)' if lost else ''} |")
+
+
+def write_results(path: str, results: dict[tuple, float | None], fields: tuple[str, ...]) -> None:
+    """Every run as JSON: its job tuple's values under ``fields``, and its ``ate_m``."""
+    rows: list[dict[str, Any]] = [{**dict(zip(fields, job)), "ate_m": ate_m}
+                                  for job, ate_m in results.items()]
+    Path(path).write_text(json.dumps(rows, indent=2))

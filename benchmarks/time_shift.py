@@ -14,11 +14,9 @@ camera's clock ahead) and delivered when it was taken.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import replace
-from pathlib import Path
 
 from vio_backend.core.config import Config
 from vio_backend.core.estimator import Estimator
@@ -27,7 +25,7 @@ from vio_backend.eval.metrics import ate
 from vio_backend.replay import trajectory_of
 from vio_backend.sim import feed
 
-from flights import ratio_row, recording_of
+from flights import ratio_row, recording_of, write_results
 
 def run_one(job: tuple[str, int, float, bool, str]) -> float | None:
     """ATE [m] of one flight, its images stamped ``shift_ms`` early, the shift given or
@@ -79,9 +77,7 @@ def main() -> int:
             print(ratio_row(kind, label, [a for _, a in runs],
                             [clean[(job[0], job[1])] for job, _ in runs]))
     if args.json:
-        Path(args.json).write_text(json.dumps(
-            [{"flight": j[0], "seed": j[1], "shift_ms": j[2], "given": j[3],
-              "backend": j[4], "ate_m": a} for j, a in results.items()], indent=2))
+        write_results(args.json, results, ("flight", "seed", "shift_ms", "given", "backend"))
     return 0
 
 
