@@ -73,6 +73,19 @@ def _run(argv, capsys):
     return code, captured.err.strip().splitlines()
 
 
+def test_the_command_line_starts_without_the_simulator_s_spline_fitting():
+    """Every command builds the simulate parser; scipy's interpolation, which only fitting
+    a recorded motion needs, is imported when that runs (it took 0.4 s of each start)."""
+    import subprocess
+    import sys
+
+    probe = ("import sys; from vio_backend import cli; cli.build_parser(); "
+             "print(sorted(m for m in sys.modules if m.split('.')[0] == 'scipy'))")
+    loaded = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True,
+                            check=True, cwd=Path(cli.__file__).parents[1]).stdout.strip()
+    assert loaded == "[]"
+
+
 def test_missing_bag_is_one_line_and_exit_2(tmp_path, capsys):
     code, err = _run(["replay", str(tmp_path / "nope"), "--out", str(tmp_path / "o")], capsys)
     assert code == 2

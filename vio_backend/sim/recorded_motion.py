@@ -20,10 +20,13 @@ last ``END_MARGIN_S`` are left out of the span it offers.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.lib.stride_tricks import sliding_window_view
-from scipy.interpolate import BSpline, make_lsq_spline
+
+if TYPE_CHECKING:
+    from scipy.interpolate import BSpline
 
 from ..io.groundtruth import Trajectory, quats_to_rotations
 from .trajectory import NS_PER_S, KinematicState
@@ -52,6 +55,10 @@ class RecordedMotion:
     @classmethod
     def fit(cls, truth: Trajectory, knot_spacing_s: float = KNOT_SPACING_S) -> "RecordedMotion":
         """Fit the poses of ``truth`` (at least a few knot spacings long)."""
+        # imported here: the command line builds the simulate parser for every command,
+        # and scipy's interpolation took 0.4 s of each replay's start
+        from scipy.interpolate import make_lsq_spline
+
         if knot_spacing_s <= 0:
             raise ValueError(f"knot spacing must be > 0 s, got {knot_spacing_s}")
         t_ns = np.asarray(truth.t_ns, dtype=np.int64)
